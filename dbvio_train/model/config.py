@@ -1,0 +1,111 @@
+"""``ModelConfig``: every size and ablation switch of the network, JSON-safe.
+
+The manifest and the checkpoints store ``to_dict()``; ``from_dict`` rebuilds the exact
+network.  ``paper()`` follows the paper and its VS-VIO / SS-VIO baselines (256x512 input,
+FlowNetS channels, visual 512, inertial 256, 2-layer LSTM of 1024); ``small()`` is a CPU
+config that trains in minutes on two cores (tests, demo).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Mapping
+
+from dbvio_runtime.errors import InputError
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Network hyper-parameters; the defaults are :meth:`small`.
+
+    Attributes:
+        height, width: network input size in pixels (frames are resized to it).
+        width_mult: encoder channel multiplier (1.0 = FlowNetS / paper channels).
+        use_db: dual-branch decoder (False = the single-LSTM "w/o DB" ablation).
+        use_dgf: depth-guided fusion (False = RGB encoder alone).
+        use_age: attitude-guided encoding (False = the rotation branch gets the raw IMU feature).
+        imu_samples: IMU samples per frame pair, k + 1 (11 on KITTI).
+        visual_dim, imu_dim: sizes of f_v and f_i / f~_i.
+        cmf_dim, cmf_heads: token width and attention heads of the cross-modal fusion.
+        hidden_size, lstm_layers: each branch's LSTM.
+        dropout: dropout probability (active in training mode only).
+    """
+
+    height: int = 64
+    width: int = 128
+    width_mult: float = 0.25
+    use_db: bool = True
+    use_dgf: bool = True
+    use_age: bool = True
+    imu_samples: int = 11
+    visual_dim: int = 128
+    imu_dim: int = 64
+    cmf_dim: int = 32
+    cmf_heads: int = 4
+    hidden_size: int = 128
+    lstm_layers: int = 2
+    dropout: float = 0.2
+
+    def __post_init__(self) -> None:
+        for name in ("height", "width", "imu_samples", "visual_dim", "imu_dim", "cmf_dim", "cmf_heads",
+                     "hidden_size", "lstm_layers"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise InputError(f"ModelConfig.{name} must be a positive int, got {v!r}")
+        for name in ("use_db", "use_dgf", "use_age"):
+            if not isinstance(getattr(self, name), bool):
+                raise InputError(f"ModelConfig.{name} must be a bool, got {getattr(self, name)!r}")
+        if self.height < 8 or self.width < 8:
+            raise InputError(f"ModelConfig input size must be >= 8x8, got {self.height}x{self.width}")
+        if self.imu_samples < 2:
+            raise InputError(f"ModelConfig.imu_samples (k + 1) must be >= 2, got {self.imu_samples}")
+        if not (isinstance(self.width_mult, (int, float)) and 0.0 < float(self.width_mult) <= 4.0):
+            raise InputError(f"ModelConfig.width_mult must be in (0, 4], got {self.width_mult!r}")
+        if not (isinstance(self.dropout, (int, float)) and 0.0 <= float(self.dropout) < 1.0):
+            raise InputError(f"ModelConfig.dropout must be in [0, 1), got {self.dropout!r}")
+        for name in ("visual_dim", "imu_dim"):
+            if getattr(self, name) % self.cmf_dim:
+                raise InputError(
+                    f"ModelConfig.{name}={getattr(self, name)} must be a multiple of cmf_dim={self.cmf_dim} "
+                    "(the cross-modal fusion splits features into cmf_dim-wide tokens)"
+                )
+        if self.cmf_dim % self.cmf_heads:
+            raise InputError(f"ModelConfig.cmf_dim={self.cmf_dim} must be a multiple of cmf_heads={self.cmf_heads}")
+
+    @classmethod
+    def paper(cls) -> "ModelConfig":
+        """The paper's network: 256x512, FlowNetS channels, visual 512, IMU 256, LSTM 2 x 1024."""
+        return cls(height=256, width=512, width_mult=1.0, visual_dim=512, imu_dim=256, cmf_dim=64,
+                   cmf_heads=4, hidden_size=1024, lstm_layers=2, dropout=0.2)
+
+    @classmethod
+    def small(cls) -> "ModelConfig":
+        """CPU config (64x128, quarter channels, hidden 128): trains in minutes on 2 cores."""
+        return cls()
+
+    @property
+    def num_imu_samples(self) -> int:
+        """Alias of ``imu_samples`` (k + 1)."""
+        return self.imu_samples
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-safe dict (ints, floats, bools) of every field."""
+        d = asdict(self)
+        d["width_mult"] = float(d["width_mult"])
+        d["dropout"] = float(d["dropout"])
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "ModelConfig":
+        """Inverse of :meth:`to_dict`; unknown keys are an error, missing keys take the defaults."""
+        if not isinstance(d, Mapping):
+            raise InputError(f"ModelConfig.from_dict expects a mapping, got {type(d).__name__}")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise InputError(f"ModelConfig.from_dict: unknown keys {unknown}; known: {sorted(known)}")
+        return cls(**dict(d))
+
+    def replace(self, **changes: Any) -> "ModelConfig":
+        """A copy with some fields changed (validated again)."""
+        return type(self).from_dict({**self.to_dict(), **changes})

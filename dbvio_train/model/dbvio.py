@@ -1,0 +1,220 @@
+"""``DBVIO``: the assembled network of the paper, stepwise by construction.
+
+One step (frame pair t -> t+1, paper Fig. 1)::
+
+    rgb pair (B,6,H,W)  -> rgb_encoder   -> F_rgb --+
+    depth pair (B,2,H,W)-> depth_encoder -> F_d ----+-> visual_fusion -> f_v
+    imu (B,k+1,6)               -> inertial_raw -> f~_i
+    [imu, phi] (B,k+1,9)        -> inertial_age -> f_i        (raw f~_i if not use_age)
+    dual:   branch_rot(f_v, f_i, h_r, c_r) -> rotvec;  branch_trans(f_v, f~_i, h_t, c_t) -> trans
+    single: branch_single(f_v, f_i, h, c) -> [rotvec, trans]
+
+``forward`` over a window is literally the Python loop of :meth:`DBVIO.step` carrying the
+state, so the per-step ONNX graphs reproduce training exactly.  Output poses are
+``[rotvec (rad), trans (m)]`` of frame t+1 in camera frame t (``delta_t = inv(T_t) T_{t+1}``).
+
+Parameter groups (the paper's schedule): stage 1 trains :meth:`frontend_parameters` with
+``decoder_parameters("single")``; stage 2 freezes the front-end (:meth:`freeze_frontend`)
+and trains ``decoder_parameters("dual")``.  The front-end is the RGB/depth encoders, the
+visual fusion and the raw inertial encoder; the AGE encoder belongs to the decoder groups,
+because the paper trains "the dual-stream LSTM and the AGE module" after the front-end.
+The single branch takes the AGE feature when ``use_age`` (so the "w/o DB" ablation keeps
+AGE), the raw one otherwise.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import torch
+from torch import Tensor, nn
+
+from dbvio_runtime.errors import InputError, StateError
+
+from .config import ModelConfig
+from .decoder import Branch
+from .encoders import FlowNetEncoder
+from .inertial import InertialEncoder
+from .visual_fusion import VisualFusion
+
+DECODERS = ("dual", "single")
+State = tuple[Tensor, ...]
+
+
+class DBVIO(nn.Module):
+    """DB-VIO network for :class:`ModelConfig` ``cfg``; see the module docstring."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        if not isinstance(cfg, ModelConfig):
+            raise InputError(f"DBVIO expects a ModelConfig, got {type(cfg).__name__}")
+        self.cfg = cfg
+        wm = cfg.width_mult
+        self.rgb_encoder = FlowNetEncoder(6, wm)
+        self.depth_encoder = FlowNetEncoder(2, wm) if cfg.use_dgf else None
+        map_hw = FlowNetEncoder.output_hw(cfg.height, cfg.width)
+        self.visual_fusion = VisualFusion(self.rgb_encoder.out_channels, map_hw, cfg.visual_dim, cfg.use_dgf, cfg.dropout)
+        self.inertial_raw = InertialEncoder(6, cfg.imu_samples, cfg.imu_dim, wm, cfg.dropout)
+        self.inertial_age = InertialEncoder(9, cfg.imu_samples, cfg.imu_dim, wm, cfg.dropout) if cfg.use_age else None
+
+        def branch(out_dim: int) -> Branch:
+            return Branch(out_dim, cfg.visual_dim, cfg.imu_dim, cfg.cmf_dim, cfg.cmf_heads, cfg.hidden_size,
+                          cfg.lstm_layers, cfg.dropout)
+
+        self.branch_rot = branch(3) if cfg.use_db else None
+        self.branch_trans = branch(3) if cfg.use_db else None
+        self.branch_single = branch(6)
+        self._frontend_frozen = False
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def default_decoder(self) -> str:
+        return "dual" if self.cfg.use_db else "single"
+
+    def _decoder(self, decoder: str | None) -> str:
+        d = self.default_decoder if decoder is None else decoder
+        if d not in DECODERS:
+            raise InputError(f"decoder must be one of {DECODERS}, got {d!r}")
+        if d == "dual" and not self.cfg.use_db:
+            raise InputError("decoder 'dual' needs ModelConfig.use_db=True; this model has the single LSTM only")
+        return d
+
+    def _ref(self) -> Tensor:
+        return self.branch_single.head[-1].weight
+
+    # ------------------------------------------------------------------ step pieces
+    def encode_visual(self, rgb_pair: Tensor, depth_pair: Tensor | None = None) -> Tensor:
+        """``rgb_pair (B,6,H,W)``, ``depth_pair (B,2,H,W)`` (needed if ``use_dgf``) -> ``f_v (B, visual_dim)``."""
+        h, w = self.cfg.height, self.cfg.width
+        if rgb_pair.ndim != 4 or tuple(rgb_pair.shape[1:]) != (6, h, w):
+            raise InputError(f"rgb_pair: expected (B, 6, {h}, {w}), got {tuple(rgb_pair.shape)}")
+        rgb_map = self.rgb_encoder(rgb_pair)
+        if self.depth_encoder is None:
+            return self.visual_fusion(rgb_map)
+        if depth_pair is None:
+            raise InputError("depth_pair is required: this model uses depth-guided fusion (use_dgf=True)")
+        if depth_pair.ndim != 4 or tuple(depth_pair.shape[1:]) != (2, h, w) or depth_pair.shape[0] != rgb_pair.shape[0]:
+            raise InputError(f"depth_pair: expected ({rgb_pair.shape[0]}, 2, {h}, {w}), got {tuple(depth_pair.shape)}")
+        return self.visual_fusion(rgb_map, self.depth_encoder(depth_pair))
+
+    def encode_inertial(self, imu: Tensor, phi: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``imu (B,k+1,6)`` [gyro rad/s, acc m/s^2], ``phi (B,k+1,3)`` rad -> ``(f_i_rot, f_i_trans)``.
+
+        ``f_i_trans`` is the raw encoding f~_i; ``f_i_rot`` the AGE encoding f_i when
+        ``use_age`` (then ``phi`` is required), else f~_i again.
+        """
+        f_raw = self.inertial_raw(imu)
+        if self.inertial_age is None:
+            return f_raw, f_raw
+        if phi is None:
+            raise InputError("phi (AGE attitude, (B, k+1, 3)) is required: this model uses AGE (use_age=True)")
+        if phi.shape[:-1] != imu.shape[:-1] or phi.shape[-1] != 3:
+            raise InputError(f"phi: expected {tuple(imu.shape[:-1]) + (3,)}, got {tuple(phi.shape)}")
+        return self.inertial_age(torch.cat([imu, phi], -1)), f_raw
+
+    def initial_state(self, batch: int, decoder: str | None = None) -> State:
+        """Zero state: ``(h_r, c_r, h_t, c_t)`` for "dual", ``(h, c)`` for "single", each (layers, B, hidden)."""
+        d = self._decoder(decoder)
+        ref = self._ref()
+        shape = (self.cfg.lstm_layers, int(batch), self.cfg.hidden_size)
+        n = 4 if d == "dual" else 2
+        return tuple(torch.zeros(shape, dtype=ref.dtype, device=ref.device) for _ in range(n))
+
+    def step(
+        self,
+        rgb_pair: Tensor,
+        depth_pair: Tensor | None,
+        imu: Tensor,
+        phi: Tensor | None,
+        state: State,
+        decoder: str | None = None,
+    ) -> tuple[Tensor, State]:
+        """One frame pair -> ``(pose6 (B,6) [rotvec rad, trans m], new_state)``."""
+        d = self._decoder(decoder)
+        n = 4 if d == "dual" else 2
+        if not isinstance(state, (tuple, list)) or len(state) != n:
+            raise StateError(f"decoder {d!r} needs a state of {n} tensors, got {type(state).__name__} "
+                             f"of length {len(state) if isinstance(state, (tuple, list)) else '?'}")
+        f_v = self.encode_visual(rgb_pair, depth_pair)
+        f_i_rot, f_i_trans = self.encode_inertial(imu, phi)
+        if d == "dual":
+            h_r, c_r, h_t, c_t = state
+            rot, h_r, c_r = self.branch_rot(f_v, f_i_rot, h_r, c_r)
+            trans, h_t, c_t = self.branch_trans(f_v, f_i_trans, h_t, c_t)
+            return torch.cat([rot, trans], -1), (h_r, c_r, h_t, c_t)
+        h, c = state
+        pose, h, c = self.branch_single(f_v, f_i_rot, h, c)
+        return pose, (h, c)
+
+    # ------------------------------------------------------------------ sequence
+    def forward(
+        self,
+        rgb: Tensor,
+        depth: Tensor | None,
+        imu: Tensor,
+        phi: Tensor | None,
+        state: State | None = None,
+        decoder: str | None = None,
+    ) -> tuple[Tensor, State]:
+        """Window forward: ``rgb (B,L,3,H,W)``, ``depth (B,L,1,H,W)``, ``imu (B,L-1,k+1,6)``,
+        ``phi (B,L-1,k+1,3)`` -> ``(poses (B,L-1,6), state)``; the loop of :meth:`step`."""
+        d = self._decoder(decoder)
+        if rgb.ndim != 5 or rgb.shape[2] != 3 or rgb.shape[1] < 2:
+            raise InputError(f"rgb: expected (B, L >= 2, 3, H, W), got {tuple(rgb.shape)}")
+        b, seq = rgb.shape[0], rgb.shape[1]
+        k1 = self.cfg.imu_samples
+        if imu.ndim != 4 or tuple(imu.shape) != (b, seq - 1, k1, 6):
+            raise InputError(f"imu: expected ({b}, {seq - 1}, {k1}, 6), got {tuple(imu.shape)}")
+        if phi is not None and tuple(phi.shape) != (b, seq - 1, k1, 3):
+            raise InputError(f"phi: expected ({b}, {seq - 1}, {k1}, 3), got {tuple(phi.shape)}")
+        if self.cfg.use_dgf:
+            if depth is None:
+                raise InputError("depth is required: this model uses depth-guided fusion (use_dgf=True)")
+            if depth.ndim != 5 or tuple(depth.shape[:3]) != (b, seq, 1) or depth.shape[3:] != rgb.shape[3:]:
+                raise InputError(f"depth: expected ({b}, {seq}, 1, {rgb.shape[3]}, {rgb.shape[4]}), "
+                                 f"got {tuple(depth.shape)}")
+        if state is None:
+            state = self.initial_state(b, d)
+        poses = []
+        for i in range(seq - 1):
+            rgb_pair = torch.cat([rgb[:, i], rgb[:, i + 1]], 1)
+            depth_pair = torch.cat([depth[:, i], depth[:, i + 1]], 1) if self.cfg.use_dgf else None
+            pose, state = self.step(rgb_pair, depth_pair, imu[:, i], None if phi is None else phi[:, i], state, d)
+            poses.append(pose)
+        return torch.stack(poses, 1), state
+
+    # ------------------------------------------------------------------ staged training
+    def frontend_modules(self) -> list[nn.Module]:
+        """RGB encoder, depth encoder (DGF), visual fusion, raw inertial encoder."""
+        mods: list[nn.Module | None] = [self.rgb_encoder, self.depth_encoder, self.visual_fusion, self.inertial_raw]
+        return [m for m in mods if m is not None]
+
+    def decoder_modules(self, decoder: str | None = None) -> list[nn.Module]:
+        """AGE encoder (if any) and the branches of ``decoder``."""
+        d = self._decoder(decoder)
+        mods: list[nn.Module | None] = [self.inertial_age]
+        mods += [self.branch_rot, self.branch_trans] if d == "dual" else [self.branch_single]
+        return [m for m in mods if m is not None]
+
+    def frontend_parameters(self) -> Iterator[nn.Parameter]:
+        for m in self.frontend_modules():
+            yield from m.parameters()
+
+    def decoder_parameters(self, decoder: str | None = None) -> Iterator[nn.Parameter]:
+        for m in self.decoder_modules(decoder):
+            yield from m.parameters()
+
+    def freeze_frontend(self, frozen: bool = True) -> None:
+        """Stop gradients into the front-end and keep its BatchNorm statistics fixed (eval mode),
+        also across later ``train()`` calls."""
+        self._frontend_frozen = bool(frozen)
+        for p in self.frontend_parameters():
+            p.requires_grad_(not frozen)
+        self.train(self.training)
+
+    def train(self, mode: bool = True) -> "DBVIO":
+        super().train(mode)
+        if self._frontend_frozen:
+            for m in self.frontend_modules():
+                m.eval()
+        return self

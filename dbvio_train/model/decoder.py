@@ -1,0 +1,79 @@
+"""Decoder pieces: a stepwise LSTM with explicit (h, c), and one pose branch (CMF + LSTM + FC).
+
+``LSTMStepCell`` is a stack of ``nn.LSTMCell`` rather than ``nn.LSTM`` so that one call is
+exactly one time step with the state passed in and out: the ONNX cell graph and the
+training loop then run the same computation (no default zero state can be traced).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from dbvio_runtime.errors import InputError
+
+from .cmf import CrossModalFusion
+
+
+class LSTMStepCell(nn.Module):
+    """``forward(x (B, in), h, c) -> (y (B, hidden), h', c')`` with ``h, c (layers, B, hidden)``.
+
+    Dropout (training only) is applied between layers, as in ``nn.LSTM(dropout=...)``.
+    """
+
+    def __init__(self, input_size: int, hidden_size: int, num_layers: int, dropout: float = 0.0):
+        super().__init__()
+        self.input_size = input_size
+        self.hidden_size = hidden_size
+        self.num_layers = num_layers
+        self.cells = nn.ModuleList(
+            [nn.LSTMCell(input_size if i == 0 else hidden_size, hidden_size) for i in range(num_layers)]
+        )
+        self.dropout = nn.Dropout(dropout)
+
+    def state_shape(self, batch: int) -> tuple[int, int, int]:
+        """Shape of ``h`` and of ``c``: ``(layers, batch, hidden)``."""
+        return (self.num_layers, batch, self.hidden_size)
+
+    def forward(self, x: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        expected = self.state_shape(x.shape[0])
+        if tuple(h.shape) != expected or tuple(c.shape) != expected:
+            raise InputError(
+                f"LSTMStepCell: h and c must have shape {expected} (layers, B, hidden), "
+                f"got {tuple(h.shape)} and {tuple(c.shape)}"
+            )
+        hs, cs = [], []
+        inp = x
+        for i, cell in enumerate(self.cells):
+            if i > 0:
+                inp = self.dropout(inp)
+            h_i, c_i = cell(inp, (h[i], c[i]))
+            hs.append(h_i)
+            cs.append(c_i)
+            inp = h_i
+        return inp, torch.stack(hs, 0), torch.stack(cs, 0)
+
+
+class Branch(nn.Module):
+    """One decoder branch: ``CMF(f_v, f_inertial) -> LSTMStepCell -> FC head``.
+
+    ``forward(f_v, f_inertial, h, c) -> (out (B, out_dim), h', c')``.  The rotation
+    branch regresses the rotation vector (rad), the translation branch the translation
+    (m, in the previous camera frame), the single branch both as ``[rotvec, trans]``.
+    """
+
+    def __init__(self, out_dim: int, visual_dim: int, imu_dim: int, cmf_dim: int, cmf_heads: int,
+                 hidden_size: int, lstm_layers: int, dropout: float = 0.0):
+        super().__init__()
+        self.out_dim = out_dim
+        self.cmf = CrossModalFusion(visual_dim, imu_dim, cmf_dim, cmf_heads, dropout)
+        self.cell = LSTMStepCell(self.cmf.out_dim, hidden_size, lstm_layers, dropout)
+        head_dim = min(128, hidden_size)
+        self.head = nn.Sequential(
+            nn.Dropout(dropout), nn.Linear(hidden_size, head_dim), nn.LeakyReLU(0.1, inplace=True),
+            nn.Linear(head_dim, out_dim),
+        )
+
+    def forward(self, f_v: Tensor, f_inertial: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        y, h2, c2 = self.cell(self.cmf(f_v, f_inertial), h, c)
+        return self.head(y), h2, c2

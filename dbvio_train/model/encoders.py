@@ -1,0 +1,127 @@
+"""FlowNetS-style convolutional encoders for the RGB pair (6 channels) and the depth pair (2).
+
+The layer list is FlowNetS's contracting part as the learned-VIO baselines use it (VS-VIO,
+SS-VIO): ``conv1 k7s2 64, conv2 k5s2 128, conv3 k5s2 256, conv3_1 k3 256, conv4 k3s2 512,
+conv4_1 512, conv5 k3s2 512, conv5_1 512, conv6 k3s2 1024``, each ``Conv(bias=False) ->
+BatchNorm -> LeakyReLU(0.1)``.  Each layer is an ``nn.Sequential`` named like the public
+FlowNetS-BN checkpoint (``conv1.0.weight``, ``conv1.1.running_mean`` ...), so its weights
+load by name.  The encoder returns the feature **map** (stride 64); flattening happens in
+:class:`~dbvio_train.model.visual_fusion.VisualFusion`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import torch
+from torch import Tensor, nn
+
+from dbvio_runtime.errors import InputError
+
+#: (name, out channels at width_mult 1, kernel, stride)
+FLOWNET_LAYERS: tuple[tuple[str, int, int, int], ...] = (
+    ("conv1", 64, 7, 2),
+    ("conv2", 128, 5, 2),
+    ("conv3", 256, 5, 2),
+    ("conv3_1", 256, 3, 1),
+    ("conv4", 512, 3, 2),
+    ("conv4_1", 512, 3, 1),
+    ("conv5", 512, 3, 2),
+    ("conv5_1", 512, 3, 1),
+    ("conv6", 1024, 3, 2),
+)
+
+
+def scaled_channels(channels: int, width_mult: float) -> int:
+    """Channel count times ``width_mult``, at least 4."""
+    return max(4, int(round(channels * float(width_mult))))
+
+
+def _conv_bn(in_ch: int, out_ch: int, kernel: int, stride: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(in_ch, out_ch, kernel_size=kernel, stride=stride, padding=(kernel - 1) // 2, bias=False),
+        nn.BatchNorm2d(out_ch),
+        nn.LeakyReLU(0.1, inplace=True),
+    )
+
+
+class FlowNetEncoder(nn.Module):
+    """FlowNetS contracting encoder on a channel-stacked frame pair; returns the stride-64 map."""
+
+    def __init__(self, in_ch: int, width_mult: float = 1.0):
+        super().__init__()
+        if in_ch < 1:
+            raise InputError(f"FlowNetEncoder: in_ch must be >= 1, got {in_ch}")
+        self.in_ch = int(in_ch)
+        self.width_mult = float(width_mult)
+        prev = self.in_ch
+        for name, ch, k, s in FLOWNET_LAYERS:
+            out = scaled_channels(ch, width_mult)
+            self.add_module(name, _conv_bn(prev, out, k, s))
+            prev = out
+        self.out_channels = prev
+
+    @staticmethod
+    def output_hw(height: int, width: int) -> tuple[int, int]:
+        """Spatial size of the output map for an ``height x width`` input."""
+        h, w = height, width
+        for _, _, k, s in FLOWNET_LAYERS:
+            p = (k - 1) // 2
+            h = (h + 2 * p - k) // s + 1
+            w = (w + 2 * p - k) // s + 1
+        return h, w
+
+    def forward(self, x: Tensor) -> Tensor:
+        """``(B, in_ch, H, W) -> (B, C6, H/64, W/64)`` (rounded up)."""
+        for name, _, _, _ in FLOWNET_LAYERS:
+            x = getattr(self, name)(x)
+        return x
+
+
+def load_flownet_state_dict(
+    encoder: FlowNetEncoder, state_dict: Mapping[str, Tensor], adapt_first_layer: bool = True
+) -> list[str]:
+    """Load FlowNetS-BN checkpoint weights (``conv1.0.weight``, ``conv1.1.*`` ... ``conv6.*``).
+
+    Accepts the raw state dict, a checkpoint dict with a ``"state_dict"`` entry, and
+    ``module.``-prefixed keys (DataParallel).  Keys of other layers (``deconv*``,
+    ``predict_flow*``, ``conv6_1``) are ignored.  When the encoder's first layer has a
+    different input channel count (the 2-channel depth encoder), ``adapt_first_layer``
+    averages each frame's 3 RGB input filters into one (frame 1 -> channel 0, frame 2 ->
+    channel 1); otherwise that key is skipped.
+
+    Returns the list of encoder keys that were loaded.  Raises :class:`InputError` on a
+    shape mismatch (e.g. an encoder with ``width_mult != 1``) or when nothing matched.
+    """
+    if "state_dict" in state_dict and isinstance(state_dict["state_dict"], Mapping):
+        state_dict = state_dict["state_dict"]
+    src = {(k[len("module."):] if k.startswith("module.") else k): v for k, v in state_dict.items()}
+    own = encoder.state_dict()
+    new: dict[str, Tensor] = {}
+    for key, target in own.items():
+        if key not in src:
+            continue
+        value = torch.as_tensor(src[key])
+        if key == "conv1.0.weight" and value.shape != target.shape:
+            if (
+                adapt_first_layer
+                and value.ndim == 4
+                and value.shape[1] == 6
+                and target.shape[1] == 2
+                and value.shape[0] == target.shape[0]
+                and value.shape[2:] == target.shape[2:]
+            ):
+                value = torch.stack([value[:, :3].mean(1), value[:, 3:].mean(1)], 1)
+            else:
+                continue
+        if value.shape != target.shape:
+            raise InputError(
+                f"load_flownet_state_dict: {key} has shape {tuple(value.shape)} in the checkpoint but "
+                f"{tuple(target.shape)} in the encoder (FlowNetS weights need width_mult=1.0)"
+            )
+        new[key] = value.to(target.dtype)
+    if not new:
+        raise InputError("load_flownet_state_dict: no FlowNetS-BN keys (conv1.0.weight ...) in the state dict")
+    own.update(new)
+    encoder.load_state_dict(own)
+    return sorted(new)
