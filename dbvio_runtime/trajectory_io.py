@@ -1,0 +1,303 @@
+"""Trajectory files: TUM, KITTI and EuRoC ground truth, read and written at the edge.
+
+Formats (all poses are ``T_world_X`` 4x4 float64; quaternions are **wxyz** inside dbvio):
+
+* **TUM** -- ``t x y z qx qy qz qw`` per row, whitespace separated, ``#`` comments; the
+  quaternion is **xyzw in the file** and converted here (the one place it is).
+* **KITTI** -- 12 numbers per row, the row-major top 3x4 of ``T_world_cam``; no
+  timestamps (a separate times file holds one float per row, seconds).
+* **EuRoC** ground truth csv (``state_groundtruth_estimate0/data.csv``) -- ``#timestamp [ns],
+  p_RS_R xyz [m], q_RS wxyz, ...`` (extra columns ignored).  The pose is the body (IMU)
+  frame's, ``T_world_body``; timestamps are int64 ns in the file, float64 s here.
+
+Readers return a :class:`TrajectoryData` ``(times_s or None, T_world_cam)`` and raise
+:class:`~dbvio_runtime.errors.DataFormatError` naming the file and line of a malformed row.
+NumPy only: this module belongs to the torch-free runtime (``dbvio-run`` writes with it).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .errors import DataFormatError, InputError, NonFiniteInputError
+from .geometry import (
+    matrix_to_quat_wxyz,
+    quat_wxyz_to_matrix,
+    quat_wxyz_to_xyzw,
+    quat_xyzw_to_wxyz,
+    se3_from_rt,
+)
+
+__all__ = [
+    "TrajectoryFormat",
+    "TrajectoryData",
+    "detect_format",
+    "read_tum",
+    "write_tum",
+    "read_kitti",
+    "write_kitti",
+    "read_times",
+    "write_times",
+    "read_euroc_groundtruth",
+    "read_trajectory",
+]
+
+#: a quaternion whose norm is further than this from 1 is a broken row, not rounding
+QUAT_NORM_TOL = 0.05
+#: digits written for pose entries (%.17g round-trips float64 exactly)
+_POSE_FMT = "%.17g"
+#: timestamps in seconds with nanosecond resolution
+_TIME_FMT = "%.9f"
+
+
+class TrajectoryFormat(str, enum.Enum):
+    """The trajectory file formats dbvio reads (the value is the CLI spelling)."""
+
+    TUM = "tum"
+    KITTI = "kitti"
+    EUROC = "euroc"
+
+
+class TrajectoryData(NamedTuple):
+    """A trajectory as read from a file.
+
+    ``times_s`` is ``(N,)`` float64 seconds, or ``None`` for KITTI files without a times
+    file; ``T_world_cam`` is ``(N, 4, 4)`` float64 (for EuRoC ground truth it is the
+    body/IMU pose ``T_world_body``, the frame that file records).
+    """
+
+    times_s: NDArray[np.float64] | None
+    T_world_cam: NDArray[np.float64]
+
+
+# --------------------------------------------------------------------------- parsing
+
+
+def _rows(path: Path, sep: str | None) -> list[tuple[int, list[str]]]:
+    """Non-empty, non-comment rows as ``(1-based line number, fields)``."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise DataFormatError("file not found", path) from None
+    except UnicodeDecodeError as exc:
+        raise DataFormatError(f"not a text file ({exc})", path) from None
+    out = []
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        fields = [f.strip() for f in line.split(sep)] if sep else line.split()
+        out.append((lineno, fields))
+    if not out:
+        raise DataFormatError("no data rows", path)
+    return out
+
+
+def _floats(fields: list[str], path: Path, lineno: int) -> list[float]:
+    try:
+        vals = [float(f) for f in fields]
+    except ValueError:
+        raise DataFormatError(f"non-numeric value in row {fields!r}", path, lineno) from None
+    if not all(math.isfinite(v) for v in vals):
+        raise DataFormatError(f"non-finite value in row {fields!r}", path, lineno)
+    return vals
+
+
+def _check_quat(q: list[float], path: Path, lineno: int) -> None:
+    norm = math.sqrt(sum(v * v for v in q))
+    if abs(norm - 1.0) > QUAT_NORM_TOL:
+        raise DataFormatError(f"quaternion norm {norm:.4g} is not 1", path, lineno)
+
+
+def _check_increasing(times_s: NDArray, linenos: list[int], path: Path) -> None:
+    bad = np.flatnonzero(np.diff(times_s) <= 0.0)
+    if bad.size:
+        i = int(bad[0]) + 1
+        raise DataFormatError(
+            f"timestamps must increase strictly ({times_s[i]!r} after {times_s[i - 1]!r})",
+            path,
+            linenos[i],
+        )
+
+
+def detect_format(path: str | Path) -> TrajectoryFormat:
+    """Guess a file's format from its first data row (commas: EuRoC; 12 numbers: KITTI; 8: TUM)."""
+    path = Path(path)
+    lineno, fields = _rows(path, None)[0]
+    line = " ".join(fields)
+    if "," in line:
+        n = len([f for f in line.split(",") if f.strip()])
+        if n >= 8:
+            return TrajectoryFormat.EUROC
+        raise DataFormatError(f"comma-separated row with {n} columns is no known trajectory format", path, lineno)
+    if len(fields) == 12:
+        return TrajectoryFormat.KITTI
+    if len(fields) == 8:
+        return TrajectoryFormat.TUM
+    raise DataFormatError(
+        f"row with {len(fields)} columns: expected 8 (TUM), 12 (KITTI) or a EuRoC csv", path, lineno
+    )
+
+
+# --------------------------------------------------------------------------- readers
+
+
+def read_tum(path: str | Path) -> TrajectoryData:
+    """Read a TUM file ``t x y z qx qy qz qw`` (quaternion xyzw in the file, wxyz inside)."""
+    path = Path(path)
+    rows = _rows(path, None)
+    data = np.empty((len(rows), 8))
+    for k, (lineno, fields) in enumerate(rows):
+        if len(fields) != 8:
+            raise DataFormatError(f"TUM row needs 8 numbers, got {len(fields)}", path, lineno)
+        vals = _floats(fields, path, lineno)
+        _check_quat(vals[4:8], path, lineno)
+        data[k] = vals
+    times_s = data[:, 0].copy()
+    _check_increasing(times_s, [r[0] for r in rows], path)
+    rot = quat_wxyz_to_matrix(quat_xyzw_to_wxyz(data[:, 4:8]))
+    return TrajectoryData(times_s, se3_from_rt(rot, data[:, 1:4]))
+
+
+def read_kitti(path: str | Path, times_path: str | Path | None = None) -> TrajectoryData:
+    """Read a KITTI pose file (12 numbers a row: the top 3x4 of ``T_world_cam``).
+
+    ``times_path`` optionally names a times file (one float a row, seconds) of the same length.
+    """
+    path = Path(path)
+    rows = _rows(path, None)
+    top = np.empty((len(rows), 12))
+    for k, (lineno, fields) in enumerate(rows):
+        if len(fields) != 12:
+            raise DataFormatError(f"KITTI row needs 12 numbers, got {len(fields)}", path, lineno)
+        top[k] = _floats(fields, path, lineno)
+    top = top.reshape(-1, 3, 4)
+    T = se3_from_rt(top[:, :, :3], top[:, :, 3])
+    times_s = None
+    if times_path is not None:
+        times_s = read_times(times_path)
+        if times_s.shape[0] != T.shape[0]:
+            raise DataFormatError(
+                f"times file has {times_s.shape[0]} rows but {path} has {T.shape[0]} poses", times_path
+            )
+    return TrajectoryData(times_s, T)
+
+
+def read_times(path: str | Path) -> NDArray[np.float64]:
+    """Read a times file (one float a row, seconds, strictly increasing) as ``(N,)`` float64."""
+    path = Path(path)
+    rows = _rows(path, None)
+    times_s = np.empty(len(rows))
+    for k, (lineno, fields) in enumerate(rows):
+        if len(fields) != 1:
+            raise DataFormatError(f"times row needs 1 number, got {len(fields)}", path, lineno)
+        times_s[k] = _floats(fields, path, lineno)[0]
+    _check_increasing(times_s, [r[0] for r in rows], path)
+    return times_s
+
+
+def read_euroc_groundtruth(path: str | Path) -> TrajectoryData:
+    """Read a EuRoC ground-truth csv: ``t [ns], p xyz, q wxyz, ...`` -> (times s, ``T_world_body``)."""
+    path = Path(path)
+    rows = _rows(path, ",")
+    t_ns = np.empty(len(rows), dtype=np.int64)
+    pq = np.empty((len(rows), 7))
+    for k, (lineno, fields) in enumerate(rows):
+        if len(fields) < 8:
+            raise DataFormatError(f"EuRoC row needs at least 8 columns, got {len(fields)}", path, lineno)
+        try:
+            t_ns[k] = int(fields[0])
+        except ValueError:
+            raise DataFormatError(f"timestamp {fields[0]!r} is not an integer (ns)", path, lineno) from None
+        vals = _floats(fields[1:8], path, lineno)
+        _check_quat(vals[3:7], path, lineno)
+        pq[k] = vals
+    linenos = [r[0] for r in rows]
+    bad = np.flatnonzero(np.diff(t_ns) <= 0)
+    if bad.size:
+        i = int(bad[0]) + 1
+        raise DataFormatError(f"timestamps must increase strictly ({t_ns[i]} after {t_ns[i - 1]})", path, linenos[i])
+    times_s = t_ns.astype(np.float64) * 1e-9
+    rot = quat_wxyz_to_matrix(pq[:, 3:7])
+    return TrajectoryData(times_s, se3_from_rt(rot, pq[:, 0:3]))
+
+
+def read_trajectory(
+    path: str | Path,
+    fmt: TrajectoryFormat | str | None = None,
+    times_path: str | Path | None = None,
+) -> TrajectoryData:
+    """Read any supported file; ``fmt=None`` detects the format (see :func:`detect_format`)."""
+    fmt = detect_format(path) if fmt is None else TrajectoryFormat(fmt)
+    if fmt is TrajectoryFormat.KITTI:
+        return read_kitti(path, times_path)
+    if times_path is not None:
+        raise InputError(f"a times file is only meaningful for KITTI files, not {fmt.value}")
+    if fmt is TrajectoryFormat.TUM:
+        return read_tum(path)
+    return read_euroc_groundtruth(path)
+
+
+# --------------------------------------------------------------------------- writers
+
+
+def _check_poses(T_world_cam: ArrayLike) -> NDArray[np.float64]:
+    T = np.asarray(T_world_cam, dtype=np.float64)
+    if T.ndim != 3 or T.shape[1:] != (4, 4):
+        raise InputError(f"T_world_cam must be (N, 4, 4), got {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise NonFiniteInputError("T_world_cam holds NaN or Inf")
+    return T
+
+
+def _check_times(times_s: ArrayLike, n: int) -> NDArray[np.float64]:
+    t = np.asarray(times_s, dtype=np.float64)
+    if t.shape != (n,):
+        raise InputError(f"times_s must be ({n},), got {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise NonFiniteInputError("times_s holds NaN or Inf")
+    return t
+
+
+def _atomic_savetxt(path: str | Path, rows: NDArray, fmt: list[str] | str, header: str = "") -> None:
+    """Write via a temp file in the same folder + rename, so a reader never sees half a file."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent if str(path.parent) else ".")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            np.savetxt(fh, rows, fmt=fmt, header=header, comments="# ")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_tum(path: str | Path, times_s: ArrayLike, T_world_cam: ArrayLike) -> None:
+    """Write ``t x y z qx qy qz qw`` rows (quaternion xyzw in the file, as TUM and evo expect)."""
+    T = _check_poses(T_world_cam)
+    t = _check_times(times_s, T.shape[0])
+    q_xyzw = quat_wxyz_to_xyzw(matrix_to_quat_wxyz(T[:, :3, :3]))
+    rows = np.column_stack([t, T[:, :3, 3], q_xyzw])
+    _atomic_savetxt(path, rows, [_TIME_FMT] + [_POSE_FMT] * 7, header="timestamp tx ty tz qx qy qz qw")
+
+
+def write_kitti(path: str | Path, T_world_cam: ArrayLike) -> None:
+    """Write KITTI rows: the row-major top 3x4 of each ``T_world_cam`` (no header)."""
+    T = _check_poses(T_world_cam)
+    _atomic_savetxt(path, T[:, :3, :].reshape(-1, 12), _POSE_FMT)
+
+
+def write_times(path: str | Path, times_s: ArrayLike) -> None:
+    """Write a KITTI-style times file (one float a row, seconds)."""
+    t = np.asarray(times_s, dtype=np.float64).reshape(-1)
+    _check_times(t, t.shape[0])
+    _atomic_savetxt(path, t[:, None], _TIME_FMT)
