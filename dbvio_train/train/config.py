@@ -1,0 +1,250 @@
+"""Training configuration: TOML file -> frozen dataclasses, validated up front.
+
+Why dataclasses and not a dict: a typo in a config key (``lerning_rate``) must fail at load
+time with the file and key named, not silently train with a default for a day.  The model
+section is kept as a preset name plus overrides and turned into ``ModelConfig`` lazily
+(:meth:`TrainConfig.model_config`), so this module imports without torch.
+
+Units: learning rates per optimizer step, epochs as full passes over the training windows,
+``lr_schedule`` milestones in epochs of the stage.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from dbvio_runtime.errors import DataFormatError
+
+DATASET_KINDS = ("synthetic", "kitti", "euroc")
+DECODERS = ("single", "dual")
+MODEL_PRESETS = ("paper", "small")
+
+
+class ConfigError(DataFormatError):
+    """A training config file or mapping is malformed (unknown key, bad value)."""
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Where windows come from.  ``root`` is the dataset root (KITTI odometry root or the folder
+    holding the EuRoC sequence folders); synthetic data is generated from the ``synthetic_*`` fields."""
+
+    kind: str = "synthetic"
+    root: str | None = None
+    train_sequences: tuple[str, ...] = ()
+    test_sequences: tuple[str, ...] = ()
+    stride: int = 1
+    augment: bool = False
+    # synthetic generation (kind = "synthetic"); sequence names are "<preset>_<seed>"
+    synthetic_preset: str = "car"
+    synthetic_seconds: float = 10.0
+    synthetic_height: int = 64
+    synthetic_width: int = 128
+    synthetic_num_train: int = 2
+    synthetic_num_test: int = 1
+    synthetic_seed: int = 0
+
+    def validate(self, where: str) -> None:
+        _choice(self.kind, DATASET_KINDS, f"{where}.kind")
+        if self.kind != "synthetic" and self.root is None:
+            raise ConfigError(f"{where}.root is required for dataset kind {self.kind!r}")
+        if self.kind != "synthetic" and not self.train_sequences:
+            raise ConfigError(f"{where}.train_sequences is empty")
+        _positive(self.stride, f"{where}.stride")
+        _positive(self.synthetic_seconds, f"{where}.synthetic_seconds")
+        _positive(self.synthetic_height, f"{where}.synthetic_height")
+        _positive(self.synthetic_width, f"{where}.synthetic_width")
+        _positive(self.synthetic_num_train, f"{where}.synthetic_num_train")
+        if self.synthetic_num_test < 0:
+            raise ConfigError(f"{where}.synthetic_num_test must be >= 0")
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    """One stage of the paper's staged schedule.
+
+    ``train`` names what is optimised: ``"frontend"`` (``model.frontend_parameters()``),
+    ``"decoder"`` (``model.decoder_parameters(decoder)``), ``"all"``, or a top-level submodule
+    attribute of the model (e.g. ``"inertial_age"``).  Empty = everything the stage's decoder
+    uses, minus the front-end when ``freeze_frontend``.  Frozen modules also run in eval mode
+    (batch-norm statistics and dropout frozen).  ``use_age = false`` feeds zeros for the AGE
+    attitude input (the EuRoC stage that trains the dual decoder before AGE is switched on).
+    ``lr_schedule`` = ``[[epoch, lr], ...]`` piecewise constant (first entry at epoch 0).
+    """
+
+    name: str
+    decoder: str = "single"
+    freeze_frontend: bool = False
+    train: tuple[str, ...] = ()
+    use_age: bool = True
+    epochs: int = 1
+    steps_per_epoch: int | None = None  # None = one full pass over the training windows
+    lr_schedule: tuple[tuple[int, float], ...] = ((0, 1e-4),)
+    weight_decay: float = 5e-6
+    betas: tuple[float, float] = (0.9, 0.999)
+    alpha: float = 100.0
+    lambda1: float = 0.0
+    lambda2: float = 0.0
+
+    def validate(self, where: str) -> None:
+        if not self.name or not self.name.replace("_", "").replace("-", "").isalnum():
+            raise ConfigError(f"{where}.name must be a non-empty identifier, got {self.name!r}")
+        _choice(self.decoder, DECODERS, f"{where}.decoder")
+        _positive(self.epochs, f"{where}.epochs")
+        if self.steps_per_epoch is not None:
+            _positive(self.steps_per_epoch, f"{where}.steps_per_epoch")
+        if not self.lr_schedule or self.lr_schedule[0][0] != 0:
+            raise ConfigError(f"{where}.lr_schedule must start with [0, lr], got {self.lr_schedule!r}")
+        epochs = [e for e, _ in self.lr_schedule]
+        if epochs != sorted(set(epochs)):
+            raise ConfigError(f"{where}.lr_schedule epochs must be strictly increasing, got {epochs}")
+        for _, lr in self.lr_schedule:
+            _positive(lr, f"{where}.lr_schedule lr")
+        if self.weight_decay < 0:
+            raise ConfigError(f"{where}.weight_decay must be >= 0")
+        if not all(0.0 <= b < 1.0 for b in self.betas):
+            raise ConfigError(f"{where}.betas must lie in [0, 1), got {self.betas}")
+        for k in ("alpha", "lambda1", "lambda2"):
+            if getattr(self, k) < 0:
+                raise ConfigError(f"{where}.{k} must be >= 0")
+
+    def lr_at_epoch(self, epoch: int) -> float:
+        """Piecewise-constant learning rate of the stage at ``epoch`` (0-based)."""
+        lr = self.lr_schedule[0][1]
+        for start, value in self.lr_schedule:
+            if epoch >= start:
+                lr = value
+        return lr
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a run needs; ``model`` = ``{"preset": "paper"|"small", **ModelConfig overrides}``."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    model: Mapping[str, Any] = field(default_factory=lambda: {"preset": "small"})
+    stages: tuple[StageConfig, ...] = (StageConfig(name="frontend"),)
+    batch_size: int = 16
+    seq_len: int = 11  # frames per training window (seq_len - 1 relative poses)
+    grad_clip_norm: float = 5.0  # 0 = off
+    seed: int = 0
+    amp_bf16: bool = False
+    num_workers: int = 0
+    checkpoint_every_steps: int = 0  # 0 = at the end of every epoch only
+    log_every_steps: int = 1
+
+    def validate(self, where: str = "config") -> None:
+        self.data.validate(f"{where}.data")
+        preset = self.model.get("preset", "small")
+        _choice(preset, MODEL_PRESETS, f"{where}.model.preset")
+        if not self.stages:
+            raise ConfigError(f"{where}.stages is empty")
+        names = [s.name for s in self.stages]
+        if len(set(names)) != len(names):
+            raise ConfigError(f"{where}.stages: duplicate stage names {names}")
+        for i, s in enumerate(self.stages):
+            s.validate(f"{where}.stages[{i}]")
+        _positive(self.batch_size, f"{where}.batch_size")
+        if self.seq_len < 2:
+            raise ConfigError(f"{where}.seq_len must be >= 2 (frames per window), got {self.seq_len}")
+        if self.grad_clip_norm < 0:
+            raise ConfigError(f"{where}.grad_clip_norm must be >= 0")
+        if self.num_workers < 0 or self.checkpoint_every_steps < 0:
+            raise ConfigError(f"{where}.num_workers / checkpoint_every_steps must be >= 0")
+        _positive(self.log_every_steps, f"{where}.log_every_steps")
+
+    def model_config(self):
+        """Build the ``ModelConfig``: the preset, then the overrides (unknown fields -> ConfigError)."""
+        from dbvio_train.model import ModelConfig
+
+        overrides = {k: v for k, v in self.model.items() if k != "preset"}
+        known = {f.name for f in dataclasses.fields(ModelConfig)}
+        unknown = sorted(set(overrides) - known)
+        if unknown:
+            raise ConfigError(f"config.model: unknown key(s) {unknown}; known: {sorted(known)}")
+        base = getattr(ModelConfig, self.model.get("preset", "small"))()
+        return ModelConfig.from_dict({**base.to_dict(), **overrides})
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict of builtins (lists, not tuples) for checkpoints and TOML-like round trips."""
+        return _to_builtin(dataclasses.asdict(self) | {"model": dict(self.model)})
+
+    @classmethod
+    def from_dict(cls, raw: Mapping[str, Any], where: str = "config") -> "TrainConfig":
+        raw = dict(raw)
+        data = _build(DataConfig, raw.pop("data", {}), f"{where}.data")
+        model = raw.pop("model", {"preset": "small"})
+        if not isinstance(model, Mapping):
+            raise ConfigError(f"{where}.model must be a table")
+        stages_raw = raw.pop("stages", None)
+        if not isinstance(stages_raw, list) or not stages_raw:
+            raise ConfigError(f"{where}: at least one [[stages]] table is required")
+        stages = tuple(_build(StageConfig, s, f"{where}.stages[{i}]") for i, s in enumerate(stages_raw))
+        cfg = _build(cls, raw, where, data=data, model=dict(model), stages=stages)
+        cfg.validate(where)
+        return cfg
+
+
+def load_config(path: str | Path) -> TrainConfig:
+    """Read a TOML training config; every error names the file."""
+    path = Path(path)
+    try:
+        with path.open("rb") as f:
+            raw = tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError("config file not found", path) from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"invalid TOML: {e}", path) from None
+    try:
+        return TrainConfig.from_dict(raw, where=path.name)
+    except ConfigError as e:
+        if e.path is None:
+            raise ConfigError(str(e), path) from None
+        raise
+
+
+# --- helpers -------------------------------------------------------------------------------
+
+
+def _build(cls, raw: Any, where: str, **given: Any):
+    """Instantiate dataclass ``cls`` from a TOML table, refusing unknown keys, coercing lists to tuples."""
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"{where} must be a table, got {type(raw).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(raw) - set(fields))
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {unknown}; known: {sorted(fields)}")
+    kwargs: dict[str, Any] = {}
+    for name, value in raw.items():
+        kwargs[name] = _tuplify(value) if isinstance(value, list) else value
+    kwargs.update(given)
+    try:
+        return cls(**kwargs)
+    except TypeError as e:  # a required field missing
+        raise ConfigError(f"{where}: {e}") from None
+
+
+def _tuplify(v: Any) -> Any:
+    return tuple(_tuplify(x) for x in v) if isinstance(v, (list, tuple)) else v
+
+
+def _to_builtin(v: Any) -> Any:
+    if isinstance(v, Mapping):
+        return {k: _to_builtin(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_to_builtin(x) for x in v]
+    return v
+
+
+def _choice(value: Any, options: tuple[str, ...], where: str) -> None:
+    if value not in options:
+        raise ConfigError(f"{where} must be one of {list(options)}, got {value!r}")
+
+
+def _positive(value: Any, where: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0:
+        raise ConfigError(f"{where} must be a positive number, got {value!r}")

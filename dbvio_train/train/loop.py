@@ -1,0 +1,443 @@
+"""The trainer: staged schedule, Adam + step LR, clipping, bf16 autocast, exact resume, DDP.
+
+Exact resume (the loss curve after ``--resume`` equals the uninterrupted run's) rests on
+three things, each of which the checkpoint captures or makes a pure function of position:
+
+* model / optimizer / scheduler state and the global RNG states (dropout) -- saved;
+* the sample order -- a permutation that depends only on (seed, stage, epoch), entered
+  part-way by :class:`~dbvio_train.train.ddp.ResumableDistributedSampler`;
+* augmentation randomness -- re-seeded per item from (seed, stage, epoch, index) by
+  :class:`SeededItems`, so it does not depend on worker count, worker RNG or resume.
+
+Position bookkeeping: a checkpoint stores the *next* thing to do -- ``stage`` index,
+``epoch`` and ``batch`` within it -- plus the global ``step`` count.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import math
+import random
+import time
+from contextlib import nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence as TypingSequence
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import DataLoader, Dataset
+
+from dbvio_runtime.errors import DbvioRuntimeError
+
+from . import ddp as ddp_mod
+from .checkpoint import capture_rng_state, git_commit, load_checkpoint_dict, restore_rng_state, save_checkpoint
+from .config import ConfigError, StageConfig, TrainConfig
+from .stages import apply_stage, make_optimizer, make_scheduler
+
+CHECKPOINT_DIR = "checkpoints"
+LAST_CHECKPOINT = "last.pt"
+FINAL_CHECKPOINT = "final.pt"
+METRICS_CSV = "metrics.csv"
+
+
+class TrainingError(DbvioRuntimeError):
+    """Training cannot go on: non-finite loss, a resume checkpoint that does not fit the config."""
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` produced: the last checkpoint, the metrics rows, the trained model."""
+
+    checkpoint_path: Path
+    history: list[dict[str, Any]]
+    model: nn.Module | None = None
+    finished: bool = True  # False when stopped early by ``stop_after_steps``
+    timing: dict[str, float] = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------- determinism
+
+
+def seed_everything(seed: int) -> None:
+    """Seed torch, numpy and Python's global RNGs."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _derived_seed(*parts: int) -> int:
+    h = hashlib.blake2b(repr(tuple(int(p) for p in parts)).encode(), digest_size=8).digest()
+    return int.from_bytes(h, "little") % (2**63 - 1)
+
+
+class SeededItems(Dataset):
+    """Wraps a dataset so item ``i`` of epoch ``e`` sees RNGs seeded from (seed, stage, e, i).
+
+    The global RNG states are saved and restored around the item, so in-process loading
+    (``num_workers = 0``) does not perturb the model's dropout stream either.
+    """
+
+    def __init__(self, dataset: Dataset, seed: int):
+        self.dataset = dataset
+        self.seed = int(seed)
+        self.stage = 0
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return len(self.dataset)  # type: ignore[arg-type]
+
+    def __getitem__(self, idx: int):
+        s = _derived_seed(self.seed, self.stage, self.epoch, idx)
+        saved = capture_rng_state()
+        try:
+            seed_everything(s)
+            return self.dataset[idx]
+        finally:
+            restore_rng_state(saved)
+
+
+def _worker_init(worker_id: int) -> None:
+    # per-item seeding already makes augmentation deterministic; this keeps any other
+    # worker-side randomness reproducible too
+    seed = torch.initial_seed() % 2**32
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+# ----------------------------------------------------------------------------- logging
+
+
+class MetricsLog:
+    """``metrics.csv`` (+ TensorBoard when installed), rank 0 only.
+
+    On resume the rows after the checkpoint's step are dropped (they were logged by the
+    interrupted run after its last checkpoint and will be logged again).
+    """
+
+    def __init__(self, out_dir: Path, enabled: bool, keep_up_to_step: int | None):
+        self.path = out_dir / METRICS_CSV
+        self.enabled = enabled
+        self.rows: list[dict[str, Any]] = []
+        if keep_up_to_step is not None and self.path.is_file():
+            with self.path.open(newline="") as f:
+                self.rows = [
+                    _parse_row(r) for r in csv.DictReader(f) if int(r["step"]) <= keep_up_to_step
+                ]
+        self._tb = None
+        if enabled:
+            try:
+                from torch.utils.tensorboard import SummaryWriter  # optional
+
+                self._tb = SummaryWriter(str(out_dir / "tensorboard"))
+            except ImportError:
+                self._tb = None
+            self._rewrite()
+
+    def _rewrite(self) -> None:
+        if not self.rows:
+            self.path.unlink(missing_ok=True)
+            return
+        tmp = self.path.with_suffix(".csv.tmp")
+        with tmp.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(self.rows[0]))
+            w.writeheader()
+            w.writerows(self.rows)
+        tmp.replace(self.path)
+
+    def log(self, row: dict[str, Any]) -> None:
+        self.rows.append(row)
+        if not self.enabled:
+            return
+        new = not self.path.is_file()
+        with self.path.open("a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(row))
+            if new:
+                w.writeheader()
+            w.writerow(row)
+        if self._tb is not None:
+            for k, v in row.items():
+                if k.startswith("loss") or k == "lr":
+                    self._tb.add_scalar(f"{row['stage']}/{k}", v, row["step"])
+
+    def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()
+
+
+def _parse_row(r: dict[str, str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in r.items():
+        if k == "stage":
+            out[k] = v
+        elif k in ("epoch", "step", "batch"):
+            out[k] = int(v)
+        else:
+            out[k] = float(v)
+    return out
+
+
+# ----------------------------------------------------------------------------- the loop
+
+
+def _build_dataset(cfg: TrainConfig, mcfg, sequences) -> Dataset:
+    from dbvio_train.data.windows import VioWindowDataset
+
+    return VioWindowDataset(
+        sequences,
+        seq_len=cfg.seq_len,
+        stride=cfg.data.stride,
+        k=mcfg.imu_samples - 1,
+        height=mcfg.height,
+        width=mcfg.width,
+        use_depth=mcfg.use_dgf,
+        augment=cfg.data.augment,
+        seed=cfg.seed,
+    )
+
+
+def _checkpoint_payload(
+    model: nn.Module,
+    mcfg,
+    cfg: TrainConfig,
+    optimizer: torch.optim.Optimizer,
+    scheduler,
+    rng_per_rank: list[dict[str, Any]],
+    position: tuple[int, int, int],
+    optimizer_stage: int,
+    step: int,
+    meta: dict[str, Any],
+) -> dict[str, Any]:
+    stage_i, epoch, batch = position
+    return {
+        "model": model.state_dict(),
+        "model_config": mcfg.to_dict(),
+        "train_config": cfg.to_dict(),
+        "optimizer": optimizer.state_dict(),
+        "scheduler": scheduler.state_dict(),
+        "optimizer_stage": optimizer_stage,
+        "rng": rng_per_rank[0],
+        "rng_per_rank": rng_per_rank,
+        "stage": stage_i,
+        "stage_name": cfg.stages[stage_i].name if stage_i < len(cfg.stages) else "done",
+        "epoch": epoch,
+        "batch": batch,
+        "step": step,
+        "meta": meta,
+    }
+
+
+def _next_position(cfg: TrainConfig, stage_i: int, epoch: int, batch: int, steps_per_epoch: int) -> tuple[int, int, int]:
+    """Normalise (stage, epoch, batch-done) so a finished epoch/stage points at the next one."""
+    if batch >= steps_per_epoch:
+        epoch, batch = epoch + 1, 0
+    if epoch >= cfg.stages[stage_i].epochs:
+        stage_i, epoch, batch = stage_i + 1, 0, 0
+    return stage_i, epoch, batch
+
+
+def train(
+    train_cfg: TrainConfig,
+    out_dir: str | Path,
+    train_sequences: TypingSequence | None = None,
+    progress: bool = True,
+    resume: bool | str | Path = False,
+    stop_after_steps: int | None = None,
+) -> TrainResult:
+    """Train ``train_cfg``'s stages; checkpoints and ``metrics.csv`` go to ``out_dir``.
+
+    ``train_sequences``: in-memory ``Sequence`` objects (else built from ``train_cfg.data``).
+    ``resume``: True = ``out_dir/checkpoints/last.pt``, or a checkpoint path.
+    ``stop_after_steps``: stop (with a checkpoint) once the global step count reaches it --
+    an interruption on purpose, used by tests and by time-sliced jobs.
+    Under ``torchrun`` each rank calls this; rank 0 writes files.
+    """
+    from dbvio_train.losses import DBVIOLoss
+    from dbvio_train.model import DBVIO
+
+    train_cfg.validate()
+    out_dir = Path(out_dir)
+    ctx = ddp_mod.init_distributed()
+    try:
+        if ctx.is_main:
+            (out_dir / CHECKPOINT_DIR).mkdir(parents=True, exist_ok=True)
+        mcfg = train_cfg.model_config()
+        ckpt = None
+        if resume:
+            ckpt_path = out_dir / CHECKPOINT_DIR / LAST_CHECKPOINT if resume is True else Path(resume)
+            ckpt = load_checkpoint_dict(ckpt_path)
+            if ckpt["model_config"] != mcfg.to_dict():
+                raise TrainingError(f"{ckpt_path}: checkpoint model config differs from the config's model")
+
+        seed_everything(train_cfg.seed + ctx.rank)
+        sequences = train_sequences
+        if sequences is None:
+            from .sources import build_sequences
+
+            sequences = build_sequences(train_cfg.data, "train")
+        items = SeededItems(_build_dataset(train_cfg, mcfg, sequences), train_cfg.seed)
+        model = DBVIO(mcfg)
+        meta = {
+            "dataset": train_cfg.data.kind,
+            "sequences": [getattr(s, "name", str(i)) for i, s in enumerate(sequences)],
+            "commit": git_commit() or "",
+            "world_size": ctx.world_size,
+            "metrics": {},
+        }
+
+        position = (0, 0, 0)
+        step = 0
+        if ckpt is not None:
+            model.load_state_dict(ckpt["model"])
+            position = (int(ckpt["stage"]), int(ckpt["epoch"]), int(ckpt["batch"]))
+            step = int(ckpt["step"])
+        log = MetricsLog(out_dir, ctx.is_main, keep_up_to_step=step if ckpt is not None else 0)
+
+        last_path = out_dir / CHECKPOINT_DIR / LAST_CHECKPOINT
+        timing = {"data_s": 0.0, "step_s": 0.0, "samples": 0.0}
+        finished = True
+        for stage_i in range(position[0], len(train_cfg.stages)):
+            stage = train_cfg.stages[stage_i]
+            out = _run_stage(
+                ctx, train_cfg, stage_i, stage, model, mcfg, items, DBVIOLoss, log, meta, timing,
+                start=(position[1], position[2]) if stage_i == position[0] else (0, 0),
+                resume_ckpt=ckpt if (ckpt is not None and stage_i == position[0]) else None,
+                step=step, last_path=last_path, progress=progress, stop_after_steps=stop_after_steps,
+            )
+            step, stopped = out
+            if stopped:
+                finished = False
+                break
+            if ctx.is_main:
+                _copy_checkpoint(last_path, out_dir / CHECKPOINT_DIR / f"stage_{stage.name}.pt")
+        if finished and ctx.is_main:
+            _copy_checkpoint(last_path, out_dir / CHECKPOINT_DIR / FINAL_CHECKPOINT)
+        ddp_mod.barrier(ctx)
+        log.close()
+        model.eval()
+        path = out_dir / CHECKPOINT_DIR / (FINAL_CHECKPOINT if finished else LAST_CHECKPOINT)
+        return TrainResult(path, list(log.rows), model, finished, timing)
+    finally:
+        ddp_mod.shutdown(ctx)
+
+
+def _copy_checkpoint(src: Path, dst: Path) -> None:
+    save_checkpoint(load_checkpoint_dict(src), dst)
+
+
+def _run_stage(
+    ctx, cfg: TrainConfig, stage_i: int, stage: StageConfig, model, mcfg, items: SeededItems, loss_cls,
+    log: MetricsLog, meta: dict, timing: dict, start: tuple[int, int], resume_ckpt, step: int,
+    last_path: Path, progress: bool, stop_after_steps: int | None,
+) -> tuple[int, bool]:
+    """Run one stage from (epoch, batch) = ``start``; returns (global step, stopped early)."""
+    model.freeze_frontend(stage.freeze_frontend)
+    params = apply_stage(model, stage)
+    net: nn.Module = model
+    if ctx.distributed:
+        net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=False)
+    sampler = ddp_mod.ResumableDistributedSampler(
+        items, num_replicas=ctx.world_size, rank=ctx.rank, shuffle=True, seed=_derived_seed(cfg.seed, stage_i) % 2**31
+    )
+    full_steps = math.ceil(sampler.num_samples / cfg.batch_size)
+    steps_per_epoch = min(full_steps, stage.steps_per_epoch) if stage.steps_per_epoch else full_steps
+    optimizer = make_optimizer(params, stage)
+    scheduler = make_scheduler(optimizer, stage, steps_per_epoch)
+    if resume_ckpt is not None:
+        if int(resume_ckpt["optimizer_stage"]) == stage_i:
+            optimizer.load_state_dict(resume_ckpt["optimizer"])
+            scheduler.load_state_dict(resume_ckpt["scheduler"])
+        states = resume_ckpt["rng_per_rank"]
+        restore_rng_state(states[ctx.rank] if ctx.rank < len(states) else states[0])
+    loss_fn = loss_cls(alpha=stage.alpha, lambda1=stage.lambda1, lambda2=stage.lambda2)
+    autocast = (
+        torch.autocast("cpu", dtype=torch.bfloat16) if cfg.amp_bf16 else nullcontext()
+    )
+    bar = None
+    if progress and ctx.is_main:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=stage.epochs * steps_per_epoch, initial=start[0] * steps_per_epoch + start[1],
+                   desc=f"stage {stage.name}", dynamic_ncols=True)
+
+    def save(position: tuple[int, int, int]) -> None:
+        rngs = ddp_mod.all_gather_objects(ctx, capture_rng_state())
+        if ctx.is_main:
+            save_checkpoint(
+                _checkpoint_payload(model, mcfg, cfg, optimizer, scheduler, rngs, position, stage_i, step, meta),
+                last_path,
+            )
+        ddp_mod.barrier(ctx)
+
+    epoch0, batch0 = start
+    try:
+        for epoch in range(epoch0, stage.epochs):
+            items.stage, items.epoch = stage_i, epoch
+            sampler.set_epoch(epoch)
+            first = batch0 if epoch == epoch0 else 0
+            sampler.set_start(first * cfg.batch_size)
+            gen = torch.Generator().manual_seed(_derived_seed(cfg.seed, stage_i, epoch, ctx.rank) % 2**63)
+            loader = DataLoader(items, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.num_workers,
+                                generator=gen, worker_init_fn=_worker_init, drop_last=False)
+            model.train()
+            batch_i = first
+            t_data = time.perf_counter()
+            for batch in loader:
+                if batch_i >= steps_per_epoch:
+                    break
+                t_step = time.perf_counter()
+                timing["data_s"] += t_step - t_data
+                lr = optimizer.param_groups[0]["lr"]  # the rate this step uses
+                parts = _train_step(net, model, batch, stage, mcfg, loss_fn, optimizer, scheduler, params, cfg, autocast)
+                n = int(batch["rgb"].shape[0])
+                timing["samples"] += n
+                step += 1
+                batch_i += 1
+                parts = ddp_mod.mean_across_ranks(ctx, parts)
+                timing["step_s"] += time.perf_counter() - t_step
+                if not math.isfinite(parts["loss"]):
+                    raise TrainingError(f"non-finite loss {parts['loss']} at stage {stage.name!r} step {step}")
+                if step % cfg.log_every_steps == 0:
+                    log.log({"stage": stage.name, "epoch": epoch, "batch": batch_i, "step": step, **parts, "lr": lr})
+                meta["metrics"] = {"step": step, **parts}
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{parts['loss']:.4g}", lr=f"{lr:.2e}")
+                stop = stop_after_steps is not None and step >= stop_after_steps
+                if stop or (cfg.checkpoint_every_steps and step % cfg.checkpoint_every_steps == 0):
+                    save(_next_position(cfg, stage_i, epoch, batch_i, steps_per_epoch))
+                    if stop:
+                        return step, True
+                t_data = time.perf_counter()
+            if not (cfg.checkpoint_every_steps and step % cfg.checkpoint_every_steps == 0):
+                save(_next_position(cfg, stage_i, epoch, steps_per_epoch, steps_per_epoch))
+    finally:
+        if bar is not None:
+            bar.close()
+    return step, False
+
+
+def _train_step(
+    net: nn.Module, model, batch: dict, stage: StageConfig, mcfg, loss_fn, optimizer, scheduler,
+    params: list, cfg: TrainConfig, autocast,
+) -> dict[str, float]:
+    """One optimiser step on one batch; returns the loss parts as floats."""
+    rgb, imu, target = batch["rgb"], batch["imu"], batch["rel_pose"]
+    depth = batch["depth"] if mcfg.use_dgf else None
+    phi = batch["phi"] if stage.use_age else torch.zeros_like(batch["phi"])
+    if not mcfg.use_age:
+        phi = None
+    optimizer.zero_grad(set_to_none=True)
+    with autocast:
+        pred, _ = net(rgb, depth, imu, phi, decoder=stage.decoder)
+    loss, parts = loss_fn(pred.float(), target)
+    loss.backward()
+    if cfg.grad_clip_norm > 0:
+        torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip_norm)
+    optimizer.step()
+    scheduler.step()
+    out = {"loss": float(loss.detach())}
+    out.update({f"loss_{k}": float(v) for k, v in parts.items() if k != "total"})
+    return out
