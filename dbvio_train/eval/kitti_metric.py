@@ -4,7 +4,7 @@ For every first frame ``0, 10, 20, ...`` (``step_size = 10``) and every segment 
 ``L`` in 100..800 m, the last frame is the first one whose distance *along the ground
 truth* exceeds ``dist[first] + L`` (``lastFrameFromSegmentLength``; segments that run off
 the end are skipped).  With ``delta_gt = inv(P_gt[first]) P_gt[last]`` and ``delta_est``
-likewise, ``pose_error = inv(delta_est) @ delta_gt``; its rotation error is
+likewise, ``pose_error = inv(delta_est) @ delta_gt`` (general matrix inverses, as the devkit); its rotation error is
 ``acos(clip((trace(R) - 1) / 2, -1, 1))`` and its translation error the norm of its
 translation (the same numbers as for ``inv(delta_gt) @ delta_est``), each divided by ``L``.
 The devkit averages over **all segments** (of every length, and of every sequence when
@@ -25,7 +25,6 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dbvio_runtime.errors import InputError, NonFiniteInputError
-from dbvio_runtime.geometry import se3_inverse
 
 __all__ = [
     "KITTI_LENGTHS_M",
@@ -170,9 +169,12 @@ def kitti_segment_errors(
     keep = last_grid >= 0
     f, l, L = first_grid[keep], last_grid[keep], length_grid[keep]
 
-    delta_gt = se3_inverse(gt[f]) @ gt[l]
-    delta_est = se3_inverse(est[f]) @ est[l]
-    pose_error = se3_inverse(delta_est) @ delta_gt
+    # the devkit's Matrix::inv is a general inverse, not the transpose: files store rotations to
+    # ~7 digits, and acos near 1 turns R^T R != I into ~3e-4 rad of phantom error per segment
+    inv = np.linalg.inv
+    delta_gt = inv(gt[f]) @ gt[l]
+    delta_est = inv(est[f]) @ est[l]
+    pose_error = inv(delta_est) @ delta_gt
     r_err = kitti_rotation_error_rad(pose_error[:, :3, :3])
     t_err = np.linalg.norm(pose_error[:, :3, 3], axis=-1)
     return SegmentErrors(f, l, L, t_err / L, r_err / L)

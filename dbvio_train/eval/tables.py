@@ -1,0 +1,80 @@
+"""Markdown results tables in the format of the paper's Tables (KITTI: per sequence + Ave.; EuRoC: Ave.).
+
+Columns per sequence: ``t_rel (%)``, ``r_rel (°/km)`` and, where given, ``ATE (m)``.  The
+"Ave." column is the mean of the per-sequence values, as the paper's tables compute it
+(e.g. ORB-SLAM2 on KITTI: (9.12 + 10.34 + 4.04) / 3 = 7.83) -- not the devkit's
+all-segment average.  Missing values print as "–".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from dbvio_runtime.errors import InputError
+
+from .kitti_metric import KittiMetricResult
+
+__all__ = ["SequenceScores", "scores_from_metric", "results_table_markdown"]
+
+
+@dataclass(frozen=True)
+class SequenceScores:
+    """One method's numbers on one sequence (units in the names)."""
+
+    t_rel_pct: float | None = None
+    r_rel_deg_per_km: float | None = None
+    ate_m: float | None = None
+
+
+def scores_from_metric(kitti: KittiMetricResult | None = None, ate_m: float | None = None) -> SequenceScores:
+    """Table cell values from a :class:`KittiMetricResult` and an ATE RMSE (m)."""
+    return SequenceScores(
+        None if kitti is None else kitti.t_rel_pct, None if kitti is None else kitti.r_rel_deg_per_km, ate_m
+    )
+
+
+def _fmt(v: float | None, digits: int) -> str:
+    return "–" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
+
+
+def _mean(vals: list[float | None]) -> float | None:
+    if not vals or any(v is None for v in vals):
+        return None
+    return float(np.mean(vals))
+
+
+def results_table_markdown(
+    results: Mapping[str, Mapping[str, SequenceScores]],
+    sequences: Sequence[str] | None = None,
+    with_ate: bool | None = None,
+    average: bool = True,
+    digits: tuple[int, int, int] = (2, 1, 2),
+) -> str:
+    """``results[method][sequence] -> SequenceScores`` to a Markdown table.
+
+    ``sequences`` fixes the column order (default: first-seen order); ``with_ate`` adds the
+    ATE column (default: when any method has an ATE); the average needs every sequence.
+    """
+    if not results:
+        raise InputError("no results to tabulate")
+    if sequences is None:
+        sequences = list(dict.fromkeys(s for per_seq in results.values() for s in per_seq))
+    if with_ate is None:
+        with_ate = any(sc.ate_m is not None for per_seq in results.values() for sc in per_seq.values())
+    metrics = ["t_rel (%)", "r_rel (°/km)"] + (["ATE (m)"] if with_ate else [])
+    groups = list(sequences) + (["Ave."] if average else [])
+    header = ["Method"] + [f"{g} {m}" for g in groups for m in metrics]
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] + [" ---: "] * (len(header) - 1)) + "|"]
+    for method, per_seq in results.items():
+        cols: list[list[float | None]] = []
+        for s in sequences:
+            sc = per_seq.get(s, SequenceScores())
+            cols.append([sc.t_rel_pct, sc.r_rel_deg_per_km] + ([sc.ate_m] if with_ate else []))
+        if average:
+            cols.append([_mean([c[k] for c in cols]) for k in range(len(metrics))])
+        cells = [_fmt(v, digits[k]) for c in cols for k, v in enumerate(c)]
+        lines.append("| " + " | ".join([method] + cells) + " |")
+    return "\n".join(lines) + "\n"
