@@ -106,6 +106,16 @@ def save_checkpoint(payload: dict[str, Any], path: str | Path) -> Path:
     return path
 
 
+def remove_stale_temp_files(directory: str | Path) -> list[Path]:
+    """Delete temp files left by writes that were killed before their rename (never a real checkpoint)."""
+    directory = Path(directory)
+    removed = []
+    for p in directory.glob(".*.pt.*.tmp"):
+        p.unlink(missing_ok=True)
+        removed.append(p)
+    return removed
+
+
 def _fsync_dir(directory: Path) -> None:
     try:
         fd = os.open(directory, os.O_RDONLY)

@@ -141,6 +141,7 @@ class TrainConfig:
         self.data.validate(f"{where}.data")
         preset = self.model.get("preset", "small")
         _choice(preset, MODEL_PRESETS, f"{where}.model.preset")
+        self.model_config(where)  # unknown model keys / bad values fail at load time too
         if not self.stages:
             raise ConfigError(f"{where}.stages is empty")
         names = [s.name for s in self.stages]
@@ -157,17 +158,21 @@ class TrainConfig:
             raise ConfigError(f"{where}.num_workers / checkpoint_every_steps must be >= 0")
         _positive(self.log_every_steps, f"{where}.log_every_steps")
 
-    def model_config(self):
-        """Build the ``ModelConfig``: the preset, then the overrides (unknown fields -> ConfigError)."""
+    def model_config(self, where: str = "config"):
+        """Build the ``ModelConfig``: the preset, then the overrides (unknown fields / bad values -> ConfigError)."""
+        from dbvio_runtime.errors import InputError
         from dbvio_train.model import ModelConfig
 
         overrides = {k: v for k, v in self.model.items() if k != "preset"}
         known = {f.name for f in dataclasses.fields(ModelConfig)}
         unknown = sorted(set(overrides) - known)
         if unknown:
-            raise ConfigError(f"config.model: unknown key(s) {unknown}; known: {sorted(known)}")
+            raise ConfigError(f"{where}.model: unknown key(s) {unknown}; known: {sorted(known)}")
         base = getattr(ModelConfig, self.model.get("preset", "small"))()
-        return ModelConfig.from_dict({**base.to_dict(), **overrides})
+        try:
+            return ModelConfig.from_dict({**base.to_dict(), **overrides})
+        except InputError as e:
+            raise ConfigError(f"{where}.model: {e}") from None
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict of builtins (lists, not tuples) for checkpoints and TOML-like round trips."""

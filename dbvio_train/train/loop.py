@@ -33,7 +33,7 @@ from torch.utils.data import DataLoader, Dataset
 from dbvio_runtime.errors import DbvioRuntimeError
 
 from . import ddp as ddp_mod
-from .checkpoint import capture_rng_state, git_commit, load_checkpoint_dict, restore_rng_state, save_checkpoint
+from .checkpoint import capture_rng_state, git_commit, load_checkpoint_dict, remove_stale_temp_files, restore_rng_state, save_checkpoint
 from .config import ConfigError, StageConfig, TrainConfig
 from .stages import apply_stage, make_optimizer, make_scheduler
 
@@ -263,6 +263,7 @@ def train(
     try:
         if ctx.is_main:
             (out_dir / CHECKPOINT_DIR).mkdir(parents=True, exist_ok=True)
+            remove_stale_temp_files(out_dir / CHECKPOINT_DIR)
         mcfg = train_cfg.model_config()
         ckpt = None
         if resume:

@@ -1,0 +1,83 @@
+"""Training configs: the paper's setups load as documented; malformed files fail loudly."""
+
+from pathlib import Path
+
+import pytest
+
+from dbvio_train.train.config import ConfigError, StageConfig, TrainConfig, load_config
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def test_kitti_config_is_the_papers_setup():
+    cfg = load_config(CONFIGS / "kitti.toml")
+    assert cfg.data.kind == "kitti"
+    assert cfg.data.train_sequences == ("00", "01", "02", "04", "06", "08", "09")
+    assert cfg.data.test_sequences == ("05", "07", "10")
+    m = cfg.model_config()
+    assert (m.height, m.width, m.imu_samples) == (256, 512, 11)
+    assert cfg.batch_size == 16 and cfg.seq_len == 11
+    s1, s2 = cfg.stages
+    assert (s1.decoder, s1.freeze_frontend) == ("single", False)
+    assert (s2.decoder, s2.freeze_frontend, s2.use_age) == ("dual", True, True)
+    for s in cfg.stages:  # Adam of the VS-VIO baseline
+        assert s.alpha == 100.0 and s.weight_decay == 5e-6 and s.betas == (0.9, 0.999)
+    assert [lr for _, lr in s1.lr_schedule] == [1e-4, 5e-5, 1e-5]
+
+
+def test_euroc_config_has_three_stages_and_the_papers_split():
+    cfg = load_config(CONFIGS / "euroc.toml")
+    assert set(cfg.data.test_sequences) == {"MH_03_medium", "V1_03_difficult", "V2_03_difficult"}
+    assert len(cfg.data.train_sequences) == 8 and not set(cfg.data.train_sequences) & set(cfg.data.test_sequences)
+    assert [(s.decoder, s.freeze_frontend, s.use_age) for s in cfg.stages] == [
+        ("single", False, True), ("dual", True, False), ("dual", True, True)]
+    assert all((s.lambda1, s.lambda2) == (0.2, 16.0) for s in cfg.stages[1:])
+
+
+def test_synthetic_small_config_builds_the_small_model():
+    cfg = load_config(CONFIGS / "synthetic_small.toml")
+    assert cfg.data.kind == "synthetic" and cfg.model_config().height == 64
+    assert [s.decoder for s in cfg.stages] == ["single", "dual"]
+
+
+def _write(tmp_path, text):
+    p = tmp_path / "c.toml"
+    p.write_text(text)
+    return p
+
+
+BASE = '[data]\nkind = "synthetic"\n[model]\npreset = "small"\n[[stages]]\nname = "a"\n'
+
+
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ("lerning_rate = 1\n" + BASE, ["lerning_rate"]),
+        (BASE + "epocs = 3\n", ["stages[0]", "epocs"]),
+        (BASE.replace('kind = "synthetic"', 'kind = "synthetic"\nrooot = "x"'), ["data", "rooot"]),
+        (BASE.replace('preset = "small"', 'preset = "small"\nhiden_size = 3'), ["model", "hiden_size"]),
+        (BASE + 'decoder = "triple"\n', ["decoder", "triple"]),
+        (BASE + "lr_schedule = [[1, 1e-4]]\n", ["lr_schedule"]),
+        (BASE.replace('preset = "small"', 'preset = "small"\nwidth = 3'), ["model", "64x3"]),
+        (BASE.replace('"synthetic"', '"kitti"'), ["root"]),
+        ('[data]\nkind = "synthetic"\n', ["stages"]),
+        ("batch_size = [", ["invalid TOML"]),
+    ],
+)
+def test_bad_configs_name_the_file_and_the_key(tmp_path, text, words):
+    path = _write(tmp_path, text)
+    with pytest.raises(ConfigError) as e:
+        cfg = load_config(path)
+        cfg.model_config()  # model overrides are checked against ModelConfig's fields
+    msg = str(e.value)
+    assert "c.toml" in msg
+    for w in words:
+        assert w in msg
+
+
+def test_dict_round_trip_and_lr_schedule():
+    cfg = load_config(CONFIGS / "kitti.toml")
+    again = TrainConfig.from_dict(cfg.to_dict())
+    assert again == cfg
+    s = StageConfig(name="x", lr_schedule=((0, 1e-4), (40, 5e-5), (80, 1e-5)))
+    assert [s.lr_at_epoch(e) for e in (0, 39, 40, 79, 80, 200)] == [1e-4, 1e-4, 5e-5, 5e-5, 1e-5, 1e-5]
