@@ -35,6 +35,10 @@ class StateError(DbvioRuntimeError):
     """A streaming state snapshot does not belong to this odometer or is malformed."""
 
 
+class InferenceError(DbvioRuntimeError):
+    """A model graph produced non-finite outputs; the step is rejected and the state kept."""
+
+
 class ManifestError(DbvioRuntimeError):
     """A model folder's manifest is missing, malformed, or disagrees with its graphs."""
 

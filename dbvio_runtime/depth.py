@@ -1,0 +1,131 @@
+"""Depth sources for models trained with depth (DGF): a user's monocular-depth ONNX model.
+
+The odometer takes depth per frame in one of three ways: passed to ``step(depth=...)``
+(float32 H x W metres), produced by an :class:`OnnxDepthSource` the odometer runs on each
+frame, or not at all when the model has no DGF.  Whatever the source, the network input is
+the manifest's normalised inverse depth ``d_min / clip(d, d_min, d_max)`` in ``(0, 1]``
+(:func:`dbvio_runtime.preprocess.preprocess_depth`).
+
+Presets (:data:`PRESETS`) describe a depth network's input and output:
+
+* ``depth_anything_v2`` -- 518 x 518 input, ImageNet mean/std on ``x/255``, output
+  **relative inverse depth** (affine-invariant disparity).  Its scale is unknown, so the
+  policy is per frame: divide by the frame's 99th-percentile disparity and clip to [0, 1]
+  -- the nearest structure maps to ~1 as near metric depth does, the background to ~0.
+  It is an approximation: a model trained on metric depth sees a different distribution.
+* ``metric3d`` -- Metric3D-style metric depth: 616 x 1064 input, ImageNet mean/std on the
+  0..255 scale (the same numbers / 255), output metres for a canonical focal length of
+  1000 px; ``focal_px`` of the real camera rescales it (``depth * focal_px / 1000``).
+
+A preset is a frozen dataclass: build your own for another network.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import InputError, ModelIntegrityError
+from .preprocess import DepthNormalisation, _resize, check_rgb_frame, preprocess_depth
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass(frozen=True)
+class DepthPreset:
+    """A monocular depth network's pre-/post-processing (RGB input, ``(x/255 - mean) / std``)."""
+
+    name: str
+    input_height: int
+    input_width: int
+    mean: tuple[float, float, float] = IMAGENET_MEAN
+    std: tuple[float, float, float] = IMAGENET_STD
+    output: Literal["relative_inverse_depth", "metric_depth_m"] = "relative_inverse_depth"
+    #: relative outputs: the disparity percentile that maps to normalised inverse depth 1
+    relative_percentile: float = 99.0
+    #: metric outputs: depth_m = raw * focal_px / canonical_focal_px (None: no focal rescaling)
+    canonical_focal_px: float | None = None
+    focal_px: float | None = None
+
+
+PRESETS: dict[str, DepthPreset] = {
+    "depth_anything_v2": DepthPreset("depth_anything_v2", 518, 518, output="relative_inverse_depth"),
+    "metric3d": DepthPreset("metric3d", 616, 1064, output="metric_depth_m", canonical_focal_px=1000.0),
+}
+
+
+def get_preset(preset: str | DepthPreset, **overrides: object) -> DepthPreset:
+    """A preset by name (or as given), with fields overridden (e.g. ``focal_px=718.9``)."""
+    if isinstance(preset, str):
+        if preset not in PRESETS:
+            raise InputError(f"unknown depth preset {preset!r}; known: {sorted(PRESETS)}")
+        preset = PRESETS[preset]
+    return replace(preset, **overrides) if overrides else preset
+
+
+def depth_network_input(frame: NDArray[np.uint8], preset: DepthPreset) -> NDArray[np.float32]:
+    """``uint8 (H, W, 3) RGB -> float32 (1, 3, h, w)`` for the depth network."""
+    a = _resize(check_rgb_frame(frame), preset.input_height, preset.input_width).astype(np.float32)
+    a *= np.float32(1.0 / 255.0)
+    a -= np.asarray(preset.mean, dtype=np.float32)
+    a /= np.asarray(preset.std, dtype=np.float32)
+    return np.ascontiguousarray(a.transpose(2, 0, 1)[None])
+
+
+def depth_network_output_to_input(
+    raw: NDArray[np.floating], preset: DepthPreset, height: int, width: int, norm: DepthNormalisation
+) -> NDArray[np.float32]:
+    """The depth network's output ``(h', w')`` -> the odometer's ``(1, height, width)`` depth input."""
+    out = np.asarray(raw, dtype=np.float32)
+    out = out.reshape(out.shape[-2], out.shape[-1])
+    if preset.output == "metric_depth_m":
+        if preset.canonical_focal_px is not None and preset.focal_px is not None:
+            out = out * np.float32(preset.focal_px / preset.canonical_focal_px)
+        return preprocess_depth(out, height, width, norm)
+    disp = np.where(np.isfinite(out) & (out > 0), out, 0.0).astype(np.float32)
+    ref = float(np.percentile(disp, preset.relative_percentile)) if disp.size else 0.0
+    inv = np.clip(disp / ref, 0.0, 1.0).astype(np.float32) if ref > 0 else np.zeros_like(disp)
+    return np.ascontiguousarray(_resize(inv, height, width)[None])
+
+
+class OnnxDepthSource:
+    """Runs a user's monocular-depth ONNX model on each frame (one input, first output used)."""
+
+    def __init__(self, path: str | Path, preset: str | DepthPreset = "depth_anything_v2",
+                 providers: list[str] | None = None, threads: int | None = None, sha256: str | None = None):
+        import hashlib
+
+        from .sessions import DEFAULT_PROVIDERS, _ort, session_options
+
+        self.preset = get_preset(preset)
+        self.path = Path(path)
+        try:
+            data = self.path.read_bytes()
+        except OSError as e:
+            raise ModelIntegrityError(f"depth model {str(path)!r}: cannot read: {e}") from e
+        if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
+            raise ModelIntegrityError(f"depth model {str(path)!r}: sha256 mismatch")
+        ort = _ort()
+        try:
+            self.session = ort.InferenceSession(data, sess_options=session_options(threads),
+                                                providers=list(providers or DEFAULT_PROVIDERS))
+        except Exception as e:
+            raise ModelIntegrityError(f"depth model {str(path)!r} is not a loadable ONNX graph: {e}") from e
+        inputs = self.session.get_inputs()
+        if len(inputs) != 1 or len(inputs[0].shape) != 4:
+            raise ModelIntegrityError(f"depth model {str(path)!r}: expected one (1, 3, h, w) input, got "
+                                      f"{[(i.name, i.shape) for i in inputs]}")
+        self.input_name = inputs[0].name
+        self.output_name = self.session.get_outputs()[0].name
+
+    def __call__(self, frame: NDArray[np.uint8], height: int, width: int,
+                 norm: DepthNormalisation) -> NDArray[np.float32]:
+        """Frame -> ``(1, height, width)`` normalised inverse depth (pure: no state)."""
+        x = depth_network_input(frame, self.preset)
+        raw = self.session.run([self.output_name], {self.input_name: x})[0]
+        return depth_network_output_to_input(raw, self.preset, height, width, norm)

@@ -1,0 +1,396 @@
+"""The streaming odometer: one camera frame and the IMU since the last one in, a pose out.
+
+Usage (the README's embedding example)::
+
+    odo = Odometer.from_dir("model/")              # manifest + sha256 + ONNX sessions
+    for frame_rgb, imu_block, t_s in stream:       # uint8 HxWx3 RGB, (n, 7) [t_s, gyro, acc]
+        r = odo.step(frame_rgb, imu_block, timestamp=t_s)
+        r.pose, r.delta, r.attitude                # 4x4 T_world_cam, 4x4 T_prev_cur, 3x3
+
+Step contract
+-------------
+* ``frame``: uint8 ``(H, W, 3)`` **RGB** (convert OpenCV BGR first), any size (resized to the
+  manifest's input size); the size may not change within a stream.
+* ``imu``: ``(n, 7) = [t_s, gyro_xyz rad/s, acc_xyz m/s^2]`` body frame, the samples that
+  arrived since the previous frame, at any rate.  The odometer keeps the tail of the
+  previous block (from its last sample at or before the previous frame time), so the
+  pair's window ``[t_prev, t]`` starts covered; the block must reach ``t`` (within
+  ``options.edge_tolerance_s``).  It is resampled to the manifest's ``k + 1`` samples
+  with :func:`dbvio_runtime.imu.resample_imu` (the training side's window rule).
+* ``timestamp`` (s): the frame time; **if None, the time of the block's last IMU sample**.
+  It must increase strictly and by at most ``options.max_gap_s`` per step.
+* ``depth``: float ``(H, W)`` metres for models with DGF (or an :class:`OnnxDepthSource`
+  given to :meth:`Odometer.from_dir`); ignored by models without DGF.
+* The **first** call initialises: identity pose and delta; the AGE attitude ``R_world_cam0``
+  is the caller's, or the gravity alignment of the first IMU block composed with ``R_bc``
+  (then that block must not be empty).  No inference runs on the first frame.
+
+Every argument is validated **before** any state changes; a bad call raises a specific
+:class:`~dbvio_runtime.errors.DbvioRuntimeError` subclass and leaves the odometer exactly as
+it was, so the next good call gives the result it would have given anyway.
+
+Thread safety: an ``Odometer`` is **not** thread-safe -- use one per thread (or one per
+stream behind your own lock).  Instances share nothing mutable, so two odometers in two
+threads give the same results as run alone.
+"""
+
+from __future__ import annotations
+
+import copy
+import numbers
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .errors import (
+    ImuWindowError,
+    InferenceError,
+    InputError,
+    NonFiniteInputError,
+    StateError,
+    TimestampError,
+)
+from .geometry import se3_exp_rt
+from .imu import DEFAULT_EDGE_TOLERANCE_S, AttitudeIntegrator, gravity_alignment, resample_imu
+from .manifest import Manifest
+from .preprocess import check_depth_map, preprocess_depth, preprocess_rgb
+
+
+@dataclass(frozen=True)
+class OdometerOptions:
+    """Runtime configuration (never changed by a call)."""
+
+    #: intra-op threads per session (None: onnxruntime's default)
+    threads: int | None = None
+    #: onnxruntime execution providers (None: CPU)
+    providers: tuple[str, ...] | None = None
+    #: the largest frame interval accepted (s); longer gaps raise TimestampError
+    max_gap_s: float = 1.0
+    #: how far (s) the IMU may miss the frame interval's ends and still be served
+    edge_tolerance_s: float = DEFAULT_EDGE_TOLERANCE_S
+    #: IMU blocks with more samples than this are refused (a wedged driver, not a sensor)
+    max_imu_samples: int = 100_000
+    #: physically implausible magnitudes are refused before they overflow float32 graphs
+    max_abs_gyro_rad_s: float = 1000.0
+    max_abs_acc_m_s2: float = 10_000.0
+    #: keep the accumulated trajectory in memory for :meth:`Odometer.write_trajectory`
+    keep_trajectory: bool = True
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """One step's output; arrays are read-only float64."""
+
+    index: int  #: frame index in the stream, 0 for the first
+    timestamp: float  #: frame time (s)
+    delta: NDArray[np.float64]  #: 4x4 pose of this frame in the previous camera frame
+    pose: NDArray[np.float64]  #: 4x4 accumulated T_world_cam (world = first camera frame)
+    attitude: NDArray[np.float64]  #: 3x3 AGE attitude R_world_cam (gravity-aligned world)
+    rotvec: NDArray[np.float64]  #: network rotation output (rad), so(3) log of delta's rotation
+    trans: NDArray[np.float64]  #: network translation output (m)
+
+
+@dataclass(frozen=True)
+class OdometerState:
+    """A deep snapshot of everything the odometer carries between steps."""
+
+    model_id: str
+    initialised: bool
+    index: int
+    last_time_s: float | None
+    frame_shape: tuple[int, ...] | None
+    prev_rgb: NDArray[np.float32] | None
+    prev_depth: NDArray[np.float32] | None
+    hidden: dict[str, NDArray[np.float32]]
+    attitude: NDArray[np.float64]
+    imu_tail: NDArray[np.float64]
+    pose: NDArray[np.float64]
+    times_s: tuple[float, ...] = field(default=())
+    poses: tuple[NDArray[np.float64], ...] = field(default=())
+
+
+def _ro(a: NDArray) -> NDArray:
+    a = np.array(a, dtype=np.float64)
+    a.flags.writeable = False
+    return a
+
+
+class Odometer:
+    """Torch-free DB-VIO streaming inference over the manifest's ONNX graphs."""
+
+    def __init__(self, manifest: Manifest, sessions: dict[str, Any], options: OdometerOptions | None = None,
+                 depth_source: Any = None):
+        self.manifest = manifest
+        self.options = options or OdometerOptions()
+        self._sessions = sessions
+        self._order = [g.name for g in manifest.graphs]
+        self.depth_source = depth_source
+        self._k1 = manifest.imu_samples
+        self._h, self._w = manifest.input_height, manifest.input_width
+        self._R_bc = manifest.R_bc
+        self._model_id = manifest.raw.get("model_id") or "|".join(g.sha256 for g in manifest.graphs)
+        self.reset()
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_dir(cls, model_dir: str | Path, providers: list[str] | tuple[str, ...] | None = None,
+                 threads: int | None = None, options: OdometerOptions | None = None,
+                 depth_source: Any = None) -> Odometer:
+        """Load ``model_dir`` (manifest, sha256-checked graphs, I/O-checked sessions).
+
+        ``providers`` / ``threads`` override the options' fields; ``depth_source`` (e.g. an
+        :class:`~dbvio_runtime.depth.OnnxDepthSource`) supplies depth when step gets none.
+        """
+        from .sessions import GraphSession
+
+        opts = options or OdometerOptions()
+        if providers is not None or threads is not None:
+            from dataclasses import replace
+
+            opts = replace(opts, providers=tuple(providers) if providers is not None else opts.providers,
+                           threads=threads if threads is not None else opts.threads)
+        manifest = Manifest.load(model_dir, verify=False)
+        sessions = {}
+        for g in manifest.graphs:
+            data = manifest.read_verified(g)
+            sessions[g.name] = GraphSession(g, data, providers=opts.providers, threads=opts.threads)
+        return cls(manifest, sessions, opts, depth_source)
+
+    @property
+    def providers(self) -> dict[str, tuple[str, ...]]:
+        """The execution providers each session really runs on."""
+        return {n: s.providers for n, s in self._sessions.items()}
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Back to before the first frame (a new stream)."""
+        self._initialised = False
+        self._index = 0
+        self._last_time_s: float | None = None
+        self._frame_shape: tuple[int, ...] | None = None
+        self._prev_rgb: NDArray[np.float32] | None = None
+        self._prev_depth: NDArray[np.float32] | None = None
+        self._hidden = {s.input: np.zeros(s.concrete_shape(1), dtype=np.float32) for s in self.manifest.states}
+        self._age = AttitudeIntegrator(self._R_bc, np.eye(3))
+        self._imu_tail = np.empty((0, 7))
+        self._pose = np.eye(4)
+        self._times: list[float] = []
+        self._poses: list[NDArray[np.float64]] = []
+
+    def state(self) -> OdometerState:
+        """A deep copy of the streaming state (restore it with :meth:`load_state`)."""
+        cp = lambda a: None if a is None else a.copy()  # noqa: E731
+        return OdometerState(
+            model_id=self._model_id, initialised=self._initialised, index=self._index,
+            last_time_s=self._last_time_s, frame_shape=self._frame_shape,
+            prev_rgb=cp(self._prev_rgb), prev_depth=cp(self._prev_depth),
+            hidden={k: v.copy() for k, v in self._hidden.items()}, attitude=self._age.attitude.copy(),
+            imu_tail=self._imu_tail.copy(), pose=self._pose.copy(),
+            times_s=tuple(self._times), poses=tuple(p.copy() for p in self._poses),
+        )
+
+    def load_state(self, s: OdometerState) -> None:
+        """Restore a snapshot of this model's odometer; later steps give identical outputs."""
+        if not isinstance(s, OdometerState):
+            raise StateError(f"expected an OdometerState, got {type(s).__name__}")
+        if s.model_id != self._model_id:
+            raise StateError("state snapshot belongs to a different model")
+        want = {st.input: st.concrete_shape(1) for st in self.manifest.states}
+        if set(s.hidden) != set(want) or any(np.shape(s.hidden[k]) != v for k, v in want.items()):
+            raise StateError("state snapshot's hidden tensors do not match this model")
+        if s.initialised and (s.prev_rgb is None or np.shape(s.prev_rgb) != (3, self._h, self._w)):
+            raise StateError("state snapshot's previous frame does not match this model")
+        if np.shape(s.attitude) != (3, 3) or np.shape(s.pose) != (4, 4) or np.ndim(s.imu_tail) != 2:
+            raise StateError("state snapshot is malformed")
+        self._initialised = s.initialised
+        self._index = s.index
+        self._last_time_s = s.last_time_s
+        self._frame_shape = s.frame_shape
+        self._prev_rgb = None if s.prev_rgb is None else np.array(s.prev_rgb, dtype=np.float32)
+        self._prev_depth = None if s.prev_depth is None else np.array(s.prev_depth, dtype=np.float32)
+        self._hidden = {k: np.array(v, dtype=np.float32) for k, v in s.hidden.items()}
+        self._age = AttitudeIntegrator(self._R_bc, np.array(s.attitude, dtype=np.float64))
+        self._imu_tail = np.array(s.imu_tail, dtype=np.float64)
+        self._pose = np.array(s.pose, dtype=np.float64)
+        self._times = list(s.times_s)
+        self._poses = [np.array(p, dtype=np.float64) for p in s.poses]
+
+    # ------------------------------------------------------------------ trajectory
+    @property
+    def trajectory(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``(times_s (N,), T_world_cam (N, 4, 4))`` of every accepted frame so far."""
+        return np.array(self._times, dtype=np.float64), np.array(self._poses, dtype=np.float64).reshape(-1, 4, 4)
+
+    def write_trajectory(self, path: str | Path, fmt: str = "tum") -> None:
+        """Write the trajectory as TUM (``t x y z qx qy qz qw``) or KITTI (12 numbers a row)."""
+        from . import trajectory_io
+
+        times, poses = self.trajectory
+        if fmt == "tum":
+            trajectory_io.write_tum(path, times, poses)
+        elif fmt == "kitti":
+            trajectory_io.write_kitti(path, poses)
+        else:
+            raise InputError(f"unknown trajectory format {fmt!r} (tum or kitti)")
+
+    # ------------------------------------------------------------------ validation (pure)
+    def _check_imu_block(self, imu: object) -> NDArray[np.float64]:
+        a = np.asarray(imu)
+        if a.dtype.kind not in "fiu" or a.dtype == np.bool_:
+            raise InputError(f"imu: expected a real numeric array of shape (n, 7), got dtype {a.dtype}")
+        if a.ndim == 1 and a.size == 0:
+            a = a.reshape(0, 7)
+        if a.ndim != 2 or a.shape[1] != 7:
+            raise InputError(f"imu: expected shape (n, 7) = [t_s, gyro_xyz, acc_xyz], got {a.shape}")
+        if a.shape[0] > self.options.max_imu_samples:
+            raise ImuWindowError(f"imu: {a.shape[0]} samples in one block exceed max_imu_samples "
+                                 f"{self.options.max_imu_samples}")
+        a = np.array(a, dtype=np.float64)  # own copy: the caller may reuse its buffer
+        if not np.all(np.isfinite(a)):
+            bad = int(np.argwhere(~np.isfinite(a))[0, 0])
+            raise NonFiniteInputError(f"imu: row {bad} holds NaN or Inf")
+        if a.shape[0] and (np.abs(a[:, 1:4]).max() > self.options.max_abs_gyro_rad_s
+                           or np.abs(a[:, 4:7]).max() > self.options.max_abs_acc_m_s2):
+            raise InputError("imu: gyro/acc magnitudes beyond max_abs_gyro_rad_s / max_abs_acc_m_s2 "
+                             "(units must be rad/s and m/s^2)")
+        if a.shape[0] > 1 and np.any(np.diff(a[:, 0]) <= 0):
+            bad = int(np.argmax(np.diff(a[:, 0]) <= 0)) + 1
+            raise TimestampError(f"imu: timestamps must be strictly increasing; row {bad} has t={a[bad, 0]!r}")
+        return a
+
+    @staticmethod
+    def _check_time(timestamp: object, imu: NDArray[np.float64]) -> float:
+        if timestamp is None:
+            if imu.shape[0] == 0:
+                raise ImuWindowError("timestamp is None and the IMU block is empty: no time for this frame")
+            return float(imu[-1, 0])
+        if isinstance(timestamp, (bool, np.bool_)) or not isinstance(timestamp, numbers.Real):
+            raise InputError(f"timestamp: expected seconds as a real number, got {type(timestamp).__name__}")
+        t = float(timestamp)
+        if not np.isfinite(t):
+            raise NonFiniteInputError(f"timestamp: {t!r} is not finite")
+        return t
+
+    @staticmethod
+    def _check_rotation(R: object) -> NDArray[np.float64]:
+        a = np.asarray(R)
+        if a.dtype.kind not in "fiu" or a.shape != (3, 3):
+            raise InputError(f"R_world_cam0: expected a (3, 3) rotation matrix, got {a.shape} {a.dtype}")
+        a = a.astype(np.float64)
+        if not np.all(np.isfinite(a)):
+            raise NonFiniteInputError("R_world_cam0 holds NaN or Inf")
+        if not np.allclose(a.T @ a, np.eye(3), atol=1e-6) or np.linalg.det(a) <= 0:
+            raise InputError("R_world_cam0 is not a rotation (orthonormal, det +1)")
+        return a
+
+    def _depth_input(self, frame: NDArray[np.uint8], depth: object) -> NDArray[np.float32] | None:
+        if not self.manifest.depth_required:
+            return None
+        if depth is not None:
+            d = check_depth_map(depth)
+            if d.shape[:2] != frame.shape[:2]:
+                raise InputError(f"depth: shape {d.shape} differs from the frame's {frame.shape[:2]}")
+            return preprocess_depth(d, self._h, self._w, self.manifest.depth_normalisation)
+        if self.depth_source is None:
+            raise InputError("this model uses depth (DGF): pass depth= (metres) or give the odometer a depth_source")
+        return self.depth_source(frame, self._h, self._w, self.manifest.depth_normalisation)
+
+    # ------------------------------------------------------------------ step
+    def step(self, frame: ArrayLike, imu: ArrayLike, timestamp: float | None = None,
+             depth: ArrayLike | None = None, R_world_cam0: ArrayLike | None = None) -> StepResult:
+        """Process one frame and the IMU since the previous one (see the module docstring)."""
+        frame_a = np.asarray(frame)
+        if frame_a.dtype != np.uint8 or frame_a.ndim != 3 or frame_a.shape[2] != 3:
+            raise InputError(f"frame: expected uint8 (H, W, 3) RGB, got {frame_a.dtype} {frame_a.shape}")
+        if self._frame_shape is not None and frame_a.shape != self._frame_shape:
+            raise InputError(f"frame: size {frame_a.shape} differs from the stream's {self._frame_shape}")
+        block = self._check_imu_block(imu)
+        t = self._check_time(timestamp, block)
+        if not self._initialised:
+            return self._first_step(frame_a, block, t, depth, R_world_cam0)
+        if R_world_cam0 is not None:
+            raise InputError("R_world_cam0 is only accepted on the first frame (or after reset())")
+
+        t_prev = float(self._last_time_s)  # set by the first step
+        if t <= t_prev:
+            raise TimestampError(f"frame time {t!r} s is not after the previous frame's {t_prev!r} s")
+        if t - t_prev > self.options.max_gap_s:
+            raise TimestampError(f"frame interval {t - t_prev:.6f} s exceeds max_gap_s {self.options.max_gap_s}")
+        if block.shape[0] and self._imu_tail.shape[0] and block[0, 0] <= self._imu_tail[-1, 0]:
+            raise TimestampError(f"imu: first sample t={block[0, 0]!r} is not after the previous block's last "
+                                 f"t={self._imu_tail[-1, 0]!r}")
+        stream = np.concatenate([self._imu_tail, block]) if self._imu_tail.shape[0] else block
+        if stream.shape[0] < 2:
+            raise ImuWindowError(f"imu: need >= 2 samples spanning [{t_prev}, {t}] s, have {stream.shape[0]}")
+        window = resample_imu(stream, t_prev, t, self._k1, edge_tolerance_s=self.options.edge_tolerance_s)
+
+        rgb = preprocess_rgb(frame_a, self._h, self._w)
+        depth_in = self._depth_input(frame_a, depth)
+        age = self._age.peek(window)  # committed below, after inference succeeded
+
+        env: dict[str, NDArray[np.float32]] = dict(self._hidden)
+        env["rgb_pair"] = np.concatenate([self._prev_rgb, rgb], axis=0)[None]
+        if depth_in is not None:
+            env["depth_pair"] = np.concatenate([self._prev_depth, depth_in], axis=0)[None]
+        raw = window[:, 1:7].astype(np.float32)
+        env["imu"] = raw[None]
+        env["imu_phi"] = np.concatenate([raw, age.phi.astype(np.float32)], axis=1)[None]
+        for name in self._order:
+            env.update(self._sessions[name].run(env))
+        pose_vec = np.concatenate([np.asarray(env[n], dtype=np.float64).reshape(-1) for n in self.manifest.pose_outputs])
+        new_hidden = {s.input: env[s.output] for s in self.manifest.states}
+        if not np.all(np.isfinite(pose_vec)) or not all(np.all(np.isfinite(h)) for h in new_hidden.values()):
+            raise InferenceError("the model produced NaN/Inf; step rejected, state unchanged")
+        delta = se3_exp_rt(pose_vec)
+        pose = self._pose @ delta
+
+        # ---- commit (nothing below can fail on input)
+        keep = int(np.searchsorted(stream[:, 0], t, side="right")) - 1
+        self._imu_tail = stream[max(keep, 0):].copy()
+        self._hidden = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in new_hidden.items()}
+        self._prev_rgb, self._prev_depth = rgb, depth_in
+        self._age.attitude = age.R_end
+        self._pose = pose
+        self._last_time_s = t
+        self._index += 1
+        self._record(t, pose)
+        return StepResult(index=self._index, timestamp=t, delta=_ro(delta), pose=_ro(pose),
+                          attitude=_ro(self._age.attitude), rotvec=_ro(pose_vec[:3]), trans=_ro(pose_vec[3:6]))
+
+    def _first_step(self, frame: NDArray[np.uint8], block: NDArray[np.float64], t: float, depth: object,
+                    R_world_cam0: object) -> StepResult:
+        if R_world_cam0 is not None:
+            R0 = self._check_rotation(R_world_cam0)
+        else:
+            if block.shape[0] == 0:
+                raise ImuWindowError("first frame: no IMU samples to align with gravity; pass R_world_cam0 or IMU")
+            R0 = gravity_alignment(block[:, 4:7]) @ self._R_bc
+        rgb = preprocess_rgb(frame, self._h, self._w)
+        depth_in = self._depth_input(frame, depth)
+        keep = int(np.searchsorted(block[:, 0], t, side="right")) - 1 if block.shape[0] else 0
+        # commit
+        self._imu_tail = block[max(keep, 0):].copy()
+        self._prev_rgb, self._prev_depth = rgb, depth_in
+        self._age = AttitudeIntegrator(self._R_bc, R0)
+        self._pose = np.eye(4)
+        self._last_time_s = t
+        self._frame_shape = frame.shape
+        self._initialised = True
+        self._index = 0
+        self._record(t, self._pose)
+        eye = _ro(np.eye(4))
+        return StepResult(index=0, timestamp=t, delta=eye, pose=eye, attitude=_ro(self._age.attitude),
+                          rotvec=_ro(np.zeros(3)), trans=_ro(np.zeros(3)))
+
+    def _record(self, t: float, pose: NDArray[np.float64]) -> None:
+        if self.options.keep_trajectory:
+            self._times.append(t)
+            self._poses.append(pose.copy())
+
+    def __deepcopy__(self, memo: dict) -> Odometer:  # sessions are shared, state is copied
+        other = copy.copy(self)
+        other.load_state(self.state())
+        return other

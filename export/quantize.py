@@ -1,0 +1,151 @@
+"""int8 variant of a model folder: static QDQ quantisation of the conv encoders and fusion.
+
+``export_int8(fp32_dir, doc, calibration)`` writes ``fp32_dir/int8/``, a complete model
+folder (own ``manifest.json``, ``precision: "int8"``) that ``Odometer.from_dir`` loads as is:
+
+* ``rgb_encoder``, ``depth_encoder``, ``visual_fusion`` -- the convolutions that carry ~all
+  of the FLOPs -- are quantised with ``onnxruntime.quantization.quantize_static``: QDQ
+  format, per-channel symmetric int8 weights, uint8 activations, MinMax calibration over
+  the calibration frames (the fusion is calibrated on the fp32 encoders' outputs);
+* the inertial encoders and the LSTM branches are tiny, and the recurrent state would
+  accumulate quantisation error step after step, so they stay fp32 (copied).
+
+Calibration inputs: ``calibration`` is None (synthetic frames: smooth random textures
+moved by a few pixels between the two frames of a pair, smooth positive depth), or an
+iterable of ``(rgb_pair (6,H,W) or (B,6,H,W), depth_pair (2,H,W) or (B,2,H,W) | None)``
+already pre-processed as the runtime does (:mod:`dbvio_runtime.preprocess`).
+"""
+
+from __future__ import annotations
+
+import copy
+import shutil
+import tempfile
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dbvio_runtime.manifest import MANIFEST_NAME, Manifest
+from dbvio_runtime.preprocess import DepthNormalisation, preprocess_depth, preprocess_rgb
+
+QUANTISED = ("rgb_encoder", "depth_encoder", "visual_fusion")
+
+
+def synthetic_calibration(height: int, width: int, n: int = 16, seed: int = 0,
+                          depth_norm: DepthNormalisation = DepthNormalisation()) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``n`` synthetic pre-processed ``(rgb_pair (6,H,W), depth_pair (2,H,W))`` calibration pairs."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    H, W = 2 * height, 2 * width
+    out = []
+    for _ in range(n):
+        base = rng.random((H // 4 + 2, W // 4 + 2, 3)).astype(np.float32)
+        tex = cv2.resize(base, (W + 16, H + 16), interpolation=cv2.INTER_CUBIC)
+        tex = np.clip((tex - tex.min()) / max(float(np.ptp(tex)), 1e-6) * 255, 0, 255).astype(np.uint8)
+        dx, dy = rng.integers(0, 8, size=2)
+        f0 = np.ascontiguousarray(tex[:H, :W])
+        f1 = np.ascontiguousarray(tex[dy:dy + H, dx:dx + W])
+        d = cv2.resize(rng.random((4, 8)).astype(np.float32), (W, H), interpolation=cv2.INTER_CUBIC)
+        d = 1.0 + 20.0 * np.abs(d)
+        rgb = np.concatenate([preprocess_rgb(f0, height, width), preprocess_rgb(f1, height, width)], 0)
+        dep = np.concatenate([preprocess_depth(d, height, width, depth_norm),
+                              preprocess_depth(d * 0.98, height, width, depth_norm)], 0)
+        out.append((rgb, dep))
+    return out
+
+
+def _batches(calibration: Iterable[Any]) -> list[tuple[np.ndarray, np.ndarray | None]]:
+    out = []
+    for rgb, dep in calibration:
+        rgb = np.asarray(rgb, dtype=np.float32)
+        rgb = rgb[None] if rgb.ndim == 3 else rgb
+        if dep is not None:
+            dep = np.asarray(dep, dtype=np.float32)
+            dep = dep[None] if dep.ndim == 3 else dep
+        out.append((np.ascontiguousarray(rgb), None if dep is None else np.ascontiguousarray(dep)))
+    if not out:
+        raise ValueError("calibration: no inputs")
+    return out
+
+
+class _Reader:
+    """onnxruntime CalibrationDataReader over a list of feed dicts."""
+
+    def __init__(self, feeds: list[dict[str, np.ndarray]]):
+        self._it = iter(feeds)
+
+    def get_next(self) -> dict[str, np.ndarray] | None:
+        return next(self._it, None)
+
+
+def export_int8(fp32_dir: str | Path, doc: dict[str, Any], calibration: Iterable[Any] | None = None) -> Path:
+    """Write ``fp32_dir/int8/`` (see the module docstring); returns that folder."""
+    import onnxruntime as ort
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    from export.to_onnx import _graph_entry, _write_manifest
+
+    root = Path(fp32_dir).resolve()
+    out = root / "int8"
+    out.mkdir(exist_ok=True)
+    m = Manifest.load(root)
+    if calibration is None:
+        calibration = synthetic_calibration(m.input_height, m.input_width, depth_norm=m.depth_normalisation)
+    batches = _batches(calibration)
+
+    def sess(name: str) -> Any:
+        so = ort.SessionOptions()
+        so.log_severity_level = 3
+        return ort.InferenceSession(str(m.graph_path(m.graph(name))), so, providers=["CPUExecutionProvider"])
+
+    # inputs of each quantised graph, from the fp32 encoders
+    feeds: dict[str, list[dict[str, np.ndarray]]] = {n: [] for n in QUANTISED}
+    rgb_s = sess("rgb_encoder")
+    dep_s = sess("depth_encoder") if any(g.name == "depth_encoder" for g in m.graphs) else None
+    for rgb, dep in batches:
+        feeds["rgb_encoder"].append({"rgb_pair": rgb})
+        fuse = {"rgb_features": rgb_s.run(None, {"rgb_pair": rgb})[0]}
+        if dep_s is not None:
+            if dep is None:
+                raise ValueError("calibration: this model uses depth; give (rgb_pair, depth_pair) pairs")
+            feeds["depth_encoder"].append({"depth_pair": dep})
+            fuse["depth_features"] = dep_s.run(None, {"depth_pair": dep})[0]
+        feeds["visual_fusion"].append(fuse)
+
+    new_doc = copy.deepcopy(doc)
+    new_doc["precision"] = "int8"
+    new_doc.pop("torchscript", None)
+    new_doc.pop("variants", None)
+    graphs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for g in m.graphs:
+            src = m.graph_path(g)
+            old = next(e for e in doc["graphs"] if e["name"] == g.name)
+            if g.name in QUANTISED:
+                dst = out / f"{g.name}_int8.onnx"
+                pre = Path(tmp) / f"{g.name}_pre.onnx"
+                quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
+                quantize_static(str(pre), str(dst), _Reader(feeds[g.name]), quant_format=QuantFormat.QDQ,
+                                per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                                calibrate_method=CalibrationMethod.MinMax)
+                entry = _graph_entry(g.name, dst, out, old.get("exporter", ""), precision="int8")
+                entry["quantisation"] = {"method": "onnxruntime quantize_static", "format": "QDQ",
+                                         "per_channel": True, "weights": "int8", "activations": "uint8",
+                                         "calibration": "MinMax", "calibration_batches": len(batches)}
+            else:
+                dst = out / src.name
+                shutil.copyfile(src, dst)
+                entry = _graph_entry(g.name, dst, out, old.get("exporter", ""), precision="fp32")
+            graphs.append(entry)
+    new_doc["graphs"] = graphs
+    new_doc["fp32_model_id"] = doc.get("model_id")
+    import hashlib
+
+    new_doc["model_id"] = hashlib.sha256("".join(e["sha256"] for e in graphs).encode()).hexdigest()
+    _write_manifest(out, new_doc)
+    Manifest.load(out)
+    return out
