@@ -1,0 +1,181 @@
+"""The trainer on a tiny synthetic set: stages, exact resume, bf16, metrics, dbvio-eval.
+
+Tiny = 2 synthetic car sequences of 1.5 s at 32x64, width_mult 0.125, 2-4 steps.
+"""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from dbvio_runtime.trajectory_io import read_kitti, read_tum
+from dbvio_train.train.checkpoint import load_checkpoint, load_checkpoint_dict
+from dbvio_train.train.config import TrainConfig
+from dbvio_train.train.evaluate import main as eval_main
+from dbvio_train.train.evaluate import predict_relative_poses, predict_sequence
+from dbvio_train.train.loop import train
+from dbvio_train.train.sources import build_sequences
+
+
+def tiny_raw(**top):
+    raw = {
+        "data": {"kind": "synthetic", "synthetic_seconds": 1.5, "synthetic_height": 32, "synthetic_width": 64,
+                 "synthetic_num_train": 2, "synthetic_num_test": 1, "stride": 2, "augment": True},
+        "model": {"preset": "small", "height": 32, "width": 64, "width_mult": 0.125, "hidden_size": 32,
+                  "visual_dim": 64, "imu_dim": 32, "lstm_layers": 1},
+        "batch_size": 2, "seq_len": 4, "seed": 3, "checkpoint_every_steps": 1,
+        "stages": [
+            {"name": "frontend", "decoder": "single", "epochs": 1, "steps_per_epoch": 2,
+             "lr_schedule": [[0, 1e-3]]},
+            {"name": "dual_age", "decoder": "dual", "freeze_frontend": True, "epochs": 2, "steps_per_epoch": 1,
+             "lr_schedule": [[0, 1e-3], [1, 1e-4]], "lambda1": 0.2, "lambda2": 16.0},
+        ],
+    }
+    raw.update(top)
+    return raw
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return TrainConfig.from_dict(tiny_raw())
+
+
+@pytest.fixture(scope="module")
+def sequences(cfg):
+    return build_sequences(cfg.data, "train")
+
+
+@pytest.fixture(scope="module")
+def straight(cfg, sequences, tmp_path_factory):
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("straight")
+    return out, train(cfg, out, sequences, progress=False)
+
+
+def test_stages_run_and_log(straight, cfg):
+    out, result = straight
+    assert result.finished and result.checkpoint_path.name == "final.pt"
+    assert [r["step"] for r in result.history] == [1, 2, 3, 4]
+    assert [r["stage"] for r in result.history] == ["frontend", "frontend", "dual_age", "dual_age"]
+    assert [r["lr"] for r in result.history] == [1e-3, 1e-3, 1e-3, 1e-4]  # the rate each step used
+    with (out / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert {"stage", "epoch", "step", "loss", "loss_pose", "loss_acc_t", "loss_acc_r", "lr"} <= set(rows[0])
+    assert [float(r["loss"]) for r in rows] == pytest.approx([r["loss"] for r in result.history])
+    assert all(np.isfinite(r["loss"]) for r in result.history)
+    ckpt = load_checkpoint_dict(result.checkpoint_path)
+    assert {"model", "model_config", "train_config", "optimizer", "scheduler", "rng", "stage", "epoch", "step",
+            "meta"} <= set(ckpt)
+    assert ckpt["step"] == 4 and ckpt["meta"]["dataset"] == "synthetic"
+    assert TrainConfig.from_dict(ckpt["train_config"]) == cfg
+
+
+def test_frozen_frontend_keeps_its_weights_and_the_dual_branches_learn(straight):
+    out, result = straight
+    after_stage1, _ = load_checkpoint(out / "checkpoints" / "stage_frontend.pt")
+    final, _ = load_checkpoint(result.checkpoint_path)
+    s1, s2 = after_stage1.state_dict(), final.state_dict()
+    frontend = {n for n, _ in final.named_parameters() if n.split(".")[0] in
+                ("rgb_encoder", "depth_encoder", "visual_fusion", "inertial_raw")}
+    assert frontend
+    for name in frontend:
+        assert torch.equal(s1[name], s2[name]), name
+    # batch-norm running statistics of the frozen front-end are frozen too
+    for name in s1:
+        if "running_mean" in name and name.split(".")[0] in ("rgb_encoder", "depth_encoder"):
+            assert torch.equal(s1[name], s2[name]), name
+    changed = [n for n in s2 if n.startswith(("branch_rot", "branch_trans")) and not torch.equal(s1[n], s2[n])]
+    assert changed
+
+
+def test_resume_gives_the_same_loss_curve(cfg, sequences, straight, tmp_path):
+    _, ref = straight
+    first = train(cfg, tmp_path, sequences, progress=False, stop_after_steps=2)
+    assert not first.finished and [r["step"] for r in first.history] == [1, 2]
+    second = train(cfg, tmp_path, sequences, progress=False, resume=True)
+    assert second.finished
+    assert [r["step"] for r in second.history] == [1, 2, 3, 4]
+    np.testing.assert_allclose([r["loss"] for r in second.history], [r["loss"] for r in ref.history],
+                               rtol=1e-6, atol=0)
+    a, b = load_checkpoint_dict(second.checkpoint_path), load_checkpoint_dict(ref.checkpoint_path)
+    for k in a["model"]:
+        torch.testing.assert_close(a["model"][k], b["model"][k], rtol=1e-6, atol=1e-7)
+
+
+def test_resume_mid_epoch_with_workers(sequences, tmp_path):
+    """Stop inside an epoch of a 2-worker loader with augmentation: the curve still matches."""
+    raw = tiny_raw(num_workers=2, checkpoint_every_steps=0)
+    raw["stages"] = [dict(raw["stages"][0], steps_per_epoch=3)]
+    cfg = TrainConfig.from_dict(raw)
+    ref = train(cfg, tmp_path / "ref", sequences, progress=False)
+    train(cfg, tmp_path / "cut", sequences, progress=False, stop_after_steps=1)
+    again = train(cfg, tmp_path / "cut", sequences, progress=False, resume=True)
+    np.testing.assert_allclose([r["loss"] for r in again.history], [r["loss"] for r in ref.history], rtol=1e-6)
+
+
+def test_bf16_autocast_trains(sequences, tmp_path):
+    raw = tiny_raw(amp_bf16=True)
+    raw["stages"] = raw["stages"][:1]
+    res = train(TrainConfig.from_dict(raw), tmp_path, sequences, progress=False)
+    assert len(res.history) == 2 and all(np.isfinite(r["loss"]) for r in res.history)
+
+
+def test_predict_sequence_carries_state_and_is_window_independent(straight, sequences):
+    _, result = straight
+    model, _ = load_checkpoint(result.checkpoint_path)
+    seq = sequences[0]
+    T = predict_sequence(model, seq)
+    assert T.shape == (len(seq), 4, 4)
+    np.testing.assert_array_equal(T[0], seq.T_world_cam[0])
+    pairwise = predict_relative_poses(model, seq, window=1)
+    np.testing.assert_allclose(predict_relative_poses(model, seq, window=4), pairwise, rtol=1e-5, atol=1e-6)
+    # resetting the state every 3 pairs gives different poses: the state really is carried
+    reset = np.concatenate([
+        predict_relative_poses(model, _Slice(seq, a, min(a + 3, len(seq) - 1)), window=3)
+        for a in range(0, len(seq) - 1, 3)])
+    assert reset.shape == pairwise.shape
+    assert not np.allclose(reset[3:], pairwise[3:], atol=1e-6)
+
+
+class _Slice:
+    """Frames a..b of a sequence with AGE phi taken from the whole run (only the LSTM state resets)."""
+
+    def __init__(self, seq, a, b):
+        self.s, self.a, self.b = seq, a, b
+        self.name, self.has_depth = seq.name, seq.has_depth
+        self.T_world_cam = seq.T_world_cam[a:b + 1]
+
+    def __len__(self):
+        return self.b - self.a + 1
+
+    def load_rgb(self, i):
+        return self.s.load_rgb(self.a + i)
+
+    def load_depth(self, i):
+        return self.s.load_depth(self.a + i)
+
+    def imu_windows(self, k):
+        return self.s.imu_windows(k)[self.a:self.b]
+
+    def age_phi(self, k):
+        return self.s.age_phi(k)[self.a:self.b]
+
+    def relative_pose_labels(self):
+        return self.s.relative_pose_labels()[self.a:self.b]
+
+
+def test_dbvio_eval_writes_trajectories_metrics_and_table(straight, tmp_path):
+    _, result = straight
+    out = tmp_path / "eval"
+    assert eval_main(["--checkpoint", str(result.checkpoint_path), "--out", str(out)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    (name, m), = metrics["sequences"].items()
+    assert np.isfinite(m["ate_rmse_m"]) and m["ate_alignment"] == "none"
+    kitti = read_kitti(out / f"{name}_est.kitti.txt")
+    tum = read_tum(out / f"{name}_est.tum.txt")
+    assert kitti.T_world_cam.shape == tum.T_world_cam.shape == (m["num_frames"], 4, 4)
+    np.testing.assert_allclose(kitti.T_world_cam, tum.T_world_cam, atol=1e-6)
+    assert "t_rel (%)" in (out / "results.md").read_text()
+    assert (out / f"{name}_top_view.png").stat().st_size > 0
