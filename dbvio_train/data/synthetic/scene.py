@@ -1,0 +1,222 @@
+"""A textured 3-D scene built AROUND a trajectory: ground plane, façades, boxes, pillars, sky.
+
+Everything is a planar rectangle ("quad") plus one ground plane and a background at
+infinity, which a vectorised ray caster intersects cheaply.  The scene is generated from
+the path itself -- façade walls along both sides of a road (car) or the walls of a room
+(MAV), boxes and pillars between path and walls, each placed only where it keeps a
+clearance from every path point -- so every frame has textured structure and near depth
+in view and the camera never passes through geometry.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .textures import KIND_BRICKS, KIND_CHECKER, KIND_NOISE, KIND_WINDOWS
+
+
+@dataclass(frozen=True)
+class Scene:
+    """Quads: ``origin + a*u_axis + b*v_axis``, ``a in [0, size[0]], b in [0, size[1]]`` (metres)."""
+
+    origin: NDArray[np.float64]  # (Q, 3)
+    u_axis: NDArray[np.float64]  # (Q, 3) unit
+    v_axis: NDArray[np.float64]  # (Q, 3) unit, orthogonal to u
+    size: NDArray[np.float64]  # (Q, 2)
+    normal: NDArray[np.float64]  # (Q, 3) unit, u x v
+    kind: NDArray[np.int64]  # (Q,) texture kind
+    scale: NDArray[np.float32]  # (Q,) texture scale
+    rgb: NDArray[np.float32]  # (Q, 3) base colour
+    tex_seed: NDArray[np.int64]  # (Q,)
+    ground_normal: NDArray[np.float64]  # (3,) unit, z > 0
+    ground_offset: float  # ground: normal . x = offset
+    sun_dir: NDArray[np.float64]  # (3,) unit, towards the sun
+    seed: int
+
+    @property
+    def num_quads(self) -> int:
+        return int(self.origin.shape[0])
+
+    @property
+    def centre(self) -> NDArray[np.float64]:
+        return self.origin + 0.5 * (self.size[:, :1] * self.u_axis + self.size[:, 1:] * self.v_axis)
+
+    @property
+    def radius(self) -> NDArray[np.float64]:
+        return 0.5 * np.hypot(self.size[:, 0], self.size[:, 1])
+
+    def ground_z(self, xy: NDArray) -> NDArray:
+        n = self.ground_normal
+        return (self.ground_offset - n[0] * xy[..., 0] - n[1] * xy[..., 1]) / n[2]
+
+
+class _QuadList:
+    def __init__(self, rng: np.random.Generator):
+        self.rng = rng
+        self.items: list[tuple] = []
+
+    def add(self, origin, u, v, size, kind, scale, rgb):
+        u = np.asarray(u, float) / np.linalg.norm(u)
+        v = np.asarray(v, float) / np.linalg.norm(v)
+        self.items.append((np.asarray(origin, float), u, v, np.asarray(size, float), np.cross(u, v), kind, scale, rgb,
+                           int(self.rng.integers(0, 2**20))))
+
+    def random_material(self, kinds=(KIND_NOISE, KIND_BRICKS, KIND_WINDOWS, KIND_CHECKER)):
+        rng = self.rng
+        kind = int(rng.choice(kinds))
+        hue = rng.uniform(0.35, 0.95, size=3)
+        rgb = (0.5 * hue + 0.5 * hue.mean()) * rng.uniform(0.6, 1.0)
+        return kind, float(rng.uniform(0.7, 1.5)), rgb.astype(np.float32)
+
+    def add_box(self, centre_xy, ground_z, yaw, w, d, h):
+        """Vertical box of footprint w x d (along/across yaw), height h: 4 outward sides + top."""
+        c, s = np.cos(yaw), np.sin(yaw)
+        ex, ey, up = np.array([c, s, 0.0]), np.array([-s, c, 0.0]), np.array([0.0, 0.0, 1.0])
+        base = np.array([centre_xy[0], centre_xy[1], ground_z - 0.5])
+        kind, scale, rgb = self.random_material()
+        hh = h + 0.5
+        corners = [base - 0.5 * w * ex - 0.5 * d * ey, base + 0.5 * w * ex - 0.5 * d * ey,
+                   base + 0.5 * w * ex + 0.5 * d * ey, base - 0.5 * w * ex + 0.5 * d * ey]
+        edges = [(ex, w), (ey, d), (-ex, w), (-ey, d)]
+        for corner, (e, length) in zip(corners, edges):
+            # u along the edge, v up: normal u x v points outward for counter-clockwise edges
+            self.add(corner, e, up, (length, hh), kind, scale, rgb)
+        top = base + hh * up - 0.5 * w * ex - 0.5 * d * ey
+        self.add(top, ex, ey, (w, d), kind, scale, rgb * 0.9)
+
+    def build(self, ground_normal, ground_offset, sun_dir, seed) -> Scene:
+        cols = list(zip(*self.items)) if self.items else [[]] * 9
+        def arr(i, shape, dtype=np.float64):
+            return np.asarray(cols[i], dtype=dtype).reshape(shape)
+        q = len(self.items)
+        return Scene(arr(0, (q, 3)), arr(1, (q, 3)), arr(2, (q, 3)), arr(3, (q, 2)), arr(4, (q, 3)),
+                     arr(5, (q,), np.int64), arr(6, (q,), np.float32), arr(7, (q, 3), np.float32), arr(8, (q,), np.int64),
+                     np.asarray(ground_normal, float), float(ground_offset), np.asarray(sun_dir, float), int(seed))
+
+
+def _point_segment_distance_2d(pts: NDArray, a: NDArray, b: NDArray) -> float:
+    ab = b - a
+    t = np.clip(((pts - a) @ ab) / max(ab @ ab, 1e-12), 0.0, 1.0)
+    return float(np.min(np.linalg.norm(pts - (a + t[:, None] * ab), axis=1)))
+
+
+def fit_ground(cam_xyz: NDArray, camera_height_m: float, min_clearance_m: float) -> tuple[NDArray, float]:
+    """Least-squares plane ``z = a x + b y + c`` through the camera path, lowered by the camera height."""
+    A = np.c_[cam_xyz[:, :2], np.ones(len(cam_xyz))]
+    coef, *_ = np.linalg.lstsq(A, cam_xyz[:, 2], rcond=None)
+    resid = cam_xyz[:, 2] - A @ coef
+    drop = max(camera_height_m, -resid.min() + min_clearance_m)
+    n = np.array([-coef[0], -coef[1], 1.0])
+    norm = np.linalg.norm(n)
+    return n / norm, (coef[2] - drop) / norm
+
+
+def street_scene(cam_xyz: NDArray, seed: int, camera_height_m: float = 1.65) -> Scene:
+    """Road scene: façades on both sides of the path, boxes/pillars at the kerb."""
+    rng = np.random.default_rng(seed)
+    gn, go = fit_ground(cam_xyz, camera_height_m, 0.8)
+    sun = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(0.5, 1.5)])
+    ql = _QuadList(rng)
+    pts = _resample_path(cam_xyz[:, :2], 1.0)
+    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))]
+    total = s[-1]
+
+    def at(arc):
+        return np.array([np.interp(arc, s, pts[:, 0]), np.interp(arc, s, pts[:, 1])])
+
+    for side in (-1.0, 1.0):
+        arc = -rng.uniform(5.0, 20.0)
+        offset = rng.uniform(6.0, 11.0)
+        while arc < total + 20.0:
+            seg = rng.uniform(6.0, 18.0)
+            if rng.uniform() < 0.12:
+                arc += seg * 0.5
+                continue
+            a, b = at(np.clip(arc, 0, total)), at(np.clip(arc + seg, 0, total))
+            chord = b - a
+            if np.linalg.norm(chord) < 2.0:  # path start/end or standstill: extend along the last heading
+                arc += seg
+                continue
+            tdir = chord / np.linalg.norm(chord)
+            nleft = np.array([-tdir[1], tdir[0]])
+            offset = float(np.clip(offset + rng.normal(0, 1.0), 5.0, 13.0))
+            for extra in (0.0, 3.0, 6.0):
+                pa = a + side * (offset + extra) * nleft
+                pb = b + side * (offset + extra) * nleft
+                if _point_segment_distance_2d(pts, pa, pb) > 3.0:
+                    break
+            else:
+                arc += seg
+                continue
+            kind, scale, rgb = ql.random_material((KIND_BRICKS, KIND_WINDOWS, KIND_NOISE, KIND_CHECKER))
+            height = rng.uniform(4.0, 20.0)
+            # u runs so that the normal (u x up) faces the road
+            start, end = (pa, pb) if side > 0 else (pb, pa)
+            u = np.r_[end - start, 0.0]
+            gz = float(min(_ground_z(gn, go, start), _ground_z(gn, go, end)))
+            ql.add(np.r_[start, gz - 1.0], u, [0, 0, 1], (np.linalg.norm(u), height + 1.0), kind, scale, rgb)
+            # boxes and pillars between road and façade
+            if rng.uniform() < 0.8:
+                for _ in range(int(rng.integers(1, 3))):
+                    f = rng.uniform(0.1, 0.9)
+                    lat = rng.uniform(3.0, max(3.2, offset - 1.5))
+                    pillar = rng.uniform() < 0.4
+                    w = rng.uniform(0.3, 0.6) if pillar else rng.uniform(0.5, 2.0)
+                    d = w if pillar else rng.uniform(0.5, 2.0)
+                    h = rng.uniform(3.0, 7.0) if pillar else rng.uniform(0.5, 2.5)
+                    cxy = a + f * chord + side * lat * nleft
+                    if _point_segment_distance_2d(pts, cxy, cxy) > 1.8 + 0.75 * max(w, d):
+                        ql.add_box(cxy, float(_ground_z(gn, go, cxy)), np.arctan2(tdir[1], tdir[0]), w, d, h)
+            arc += seg
+    return ql.build(gn, go, sun / np.linalg.norm(sun), seed)
+
+
+def room_scene(cam_xyz: NDArray, seed: int) -> Scene:
+    """MAV scene: textured walls enclosing the path (with margin), boxes and pillars inside."""
+    rng = np.random.default_rng(seed)
+    gn = np.array([0.0, 0.0, 1.0])
+    floor_z = float(cam_xyz[:, 2].min() - max(0.4, 0.0))
+    go = floor_z
+    sun = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(0.5, 1.5)])
+    ql = _QuadList(rng)
+    lo = cam_xyz[:, :2].min(0) - rng.uniform(1.5, 3.0, size=2)
+    hi = cam_xyz[:, :2].max(0) + rng.uniform(1.5, 3.0, size=2)
+    height = float(cam_xyz[:, 2].max() - floor_z + rng.uniform(1.5, 3.0))
+    corners = [np.array([lo[0], lo[1]]), np.array([lo[0], hi[1]]), np.array([hi[0], hi[1]]), np.array([hi[0], lo[1]])]
+    for a, b in zip(corners, corners[1:] + corners[:1]):  # clockwise seen from above: normals face inward
+        length = np.linalg.norm(b - a)
+        n_panels = max(1, int(np.ceil(length / rng.uniform(2.0, 4.0))))
+        e = (b - a) / length
+        for p in range(n_panels):
+            kind, scale, rgb = ql.random_material()
+            pa = a + e * length * p / n_panels
+            ql.add(np.r_[pa, floor_z - 0.5], np.r_[e * length / n_panels, 0.0], [0, 0, 1],
+                   (length / n_panels, height + 0.5), kind, scale * 0.6, rgb)
+    pts = cam_xyz[:, :2]
+    area = float(np.prod(hi - lo))
+    for _ in range(int(area / 4.0)):
+        cxy = rng.uniform(lo + 0.5, hi - 0.5)
+        pillar = rng.uniform() < 0.3
+        w = rng.uniform(0.2, 0.5) if pillar else rng.uniform(0.4, 1.5)
+        d = w if pillar else rng.uniform(0.4, 1.5)
+        h = height if pillar else rng.uniform(0.3, 1.2)
+        clear = 0.9 + 0.75 * max(w, d)
+        if np.min(np.linalg.norm(pts - cxy, axis=1)) > clear or (not pillar and h < cam_xyz[:, 2].min() - floor_z - 0.5):
+            ql.add_box(cxy, floor_z, rng.uniform(0, np.pi), w, d, h)
+    return ql.build(gn, go, sun / np.linalg.norm(sun), seed)
+
+
+def _ground_z(n: NDArray, offset: float, xy: NDArray) -> float:
+    return float((offset - n[0] * xy[0] - n[1] * xy[1]) / n[2])
+
+
+def _resample_path(xy: NDArray, step_m: float) -> NDArray:
+    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    s = np.r_[0.0, np.cumsum(seg)]
+    if s[-1] < step_m:
+        return xy[[0, -1]] if len(xy) > 1 else np.vstack([xy, xy])
+    grid = np.arange(0.0, s[-1] + 1e-9, step_m)
+    return np.c_[np.interp(grid, s, xy[:, 0]), np.interp(grid, s, xy[:, 1])]

@@ -1,0 +1,183 @@
+"""`make_sequence`: a trajectory, the scene built around it, the IMU and a lazy renderer -> `Sequence`.
+
+Presets (frame rate / IMU rate as the real datasets):
+
+============== ======================================== ========= ======= ===========
+preset         motion                                    frames    IMU     scene
+============== ======================================== ========= ======= ===========
+car            KITTI-like drive, 0-15 m/s, yaw dominant 10 Hz     100 Hz  street
+mav            EuRoC-like 6-DoF flight                  20 Hz     200 Hz  room
+kitti_replay   a window of real KITTI 00 camera motion  10 Hz     100 Hz  street
+euroc_replay   a window of real EuRoC V1_02 body motion 20 Hz     200 Hz  room
+============== ======================================== ========= ======= ===========
+
+The rig is a forward camera on an x-forward / z-up IMU with a small extra rotation and an
+offset (``T_bc`` is deliberately not identity).  Everything is deterministic from ``seed``.
+Frames are rendered on first access and cached (``Sequence.load_rgb`` / ``load_depth``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dbvio_runtime.errors import InputError
+from dbvio_runtime.geometry import se3_from_rt, so3_exp
+
+from ..sequence import Sequence
+from .imu_synth import ImuNoise, synthesize_imu
+from .render import render_frame
+from .scene import Scene, room_scene, street_scene
+from .trajectories import (
+    R_BODY_CAM_NOMINAL,
+    SplineTrajectory,
+    car_trajectory,
+    euroc_replay_trajectory,
+    kitti_replay_trajectory,
+    mav_trajectory,
+)
+
+PRESETS = ("car", "mav", "kitti_replay", "euroc_replay")
+
+
+def shared_data_dir() -> Path:
+    """``../shared/data`` beside the repository (the real reference trajectories)."""
+    return Path(__file__).resolve().parents[4] / "shared" / "data"
+
+
+@dataclass(frozen=True)
+class RigPreset:
+    frame_rate_hz: float
+    imu_per_frame: int
+    T_body_cam: NDArray[np.float64]
+    focal_per_width: float
+    layout: str  # "street" | "room"
+
+
+def _rig(offset_m, rotvec_rad) -> NDArray[np.float64]:
+    return se3_from_rt(R_BODY_CAM_NOMINAL @ so3_exp(np.asarray(rotvec_rad, float)), np.asarray(offset_m, float))
+
+
+_CAR_RIG = _rig([0.30, -0.06, 0.65], [0.012, -0.021, 0.008])  # camera 0.65 m above the IMU (1.65 m above road)
+_MAV_RIG = _rig([0.07, -0.02, -0.01], [-0.015, 0.01, 0.02])
+RIGS = {
+    "car": RigPreset(10.0, 10, _CAR_RIG, 0.58, "street"),
+    "kitti_replay": RigPreset(10.0, 10, _CAR_RIG, 0.58, "street"),
+    "mav": RigPreset(20.0, 10, _MAV_RIG, 0.61, "room"),
+    "euroc_replay": RigPreset(20.0, 10, _MAV_RIG, 0.61, "room"),
+}
+
+
+class SyntheticSequence(Sequence):
+    """A :class:`Sequence` that also keeps its generator's truth (trajectory, scene, IMU biases)."""
+
+    trajectory: SplineTrajectory
+    scene: Scene
+    gyro_bias_rad_s: NDArray[np.float64]
+    acc_bias_m_s2: NDArray[np.float64]
+    frame_rate_hz: float
+    imu_rate_hz: float
+    preset: str
+    replay_start_s: float | None
+
+
+def intrinsics(height: int, width: int, focal_per_width: float) -> NDArray[np.float64]:
+    f = focal_per_width * width
+    return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
+
+
+def make_trajectory(preset: str, seconds: float, seed: int, start_s: float | None = None,
+                    data_dir: Path | None = None) -> tuple[SplineTrajectory, float | None]:
+    """The body trajectory of ``preset`` over at least ``[-1, seconds + 1]`` s (and its replay start)."""
+    rig = RIGS[preset]
+    data_dir = shared_data_dir() if data_dir is None else Path(data_dir)
+    if preset == "car":
+        return car_trajectory(seconds, seed), None
+    if preset == "mav":
+        return mav_trajectory(seconds, seed), None
+    if preset == "kitti_replay":
+        return kitti_replay_trajectory(data_dir / "KITTI_00_gt.txt", data_dir / "KITTI_00_gt_times.txt", seconds,
+                                       start_s, seed, rig.T_body_cam)
+    return euroc_replay_trajectory(data_dir / "V102_groundtruth.csv", seconds, start_s, seed, rig.T_body_cam)
+
+
+def _scene_path(traj: SplineTrajectory, T_bc: NDArray) -> NDArray[np.float64]:
+    """Camera positions over the trajectory, extended 40 m straight ahead (structure at the end)."""
+    t = np.arange(traj.t_start_s, traj.t_end_s, 0.05)
+    cam = (traj.T_world_body(t) @ T_bc)[:, :3, 3]
+    v = traj.velocity_m_s(np.array([traj.t_end_s]))[0]
+    heading = v / max(np.linalg.norm(v), 1e-6) if np.linalg.norm(v) > 0.5 else traj.R_world_body(np.array([traj.t_end_s]))[0, :, 0]
+    heading = np.r_[heading[:2], 0.0] / max(np.linalg.norm(heading[:2]), 1e-6)
+    ahead = cam[-1] + np.arange(2.0, 41.0, 2.0)[:, None] * heading
+    back = cam[0] - np.arange(2.0, 21.0, 2.0)[:, None] * _initial_heading(traj)
+    return np.vstack([back[::-1], cam, ahead])
+
+
+def _initial_heading(traj: SplineTrajectory) -> NDArray:
+    x = traj.R_world_body(np.array([traj.t_start_s]))[0, :, 0]
+    return np.r_[x[:2], 0.0] / max(np.linalg.norm(x[:2]), 1e-6)
+
+
+def make_sequence(
+    preset: str = "car",
+    seconds: float = 30.0,
+    height: int = 64,
+    width: int = 128,
+    seed: int = 0,
+    noise: ImuNoise = ImuNoise(),
+    frame_rate_hz: float | None = None,
+    imu_per_frame: int | None = None,
+    exposure_jitter: bool = False,
+    start_s: float | None = None,
+    data_dir: str | Path | None = None,
+    name: str | None = None,
+) -> SyntheticSequence:
+    """One synthetic run (see the module docstring for the presets); frames render lazily."""
+    if preset not in RIGS:
+        raise InputError(f"unknown preset {preset!r}; choose one of {PRESETS}")
+    if seconds <= 0 or height < 8 or width < 8:
+        raise InputError(f"need seconds > 0 and an image >= 8x8, got {seconds}, {height}x{width}")
+    rig = RIGS[preset]
+    fps = rig.frame_rate_hz if frame_rate_hz is None else float(frame_rate_hz)
+    kpf = rig.imu_per_frame if imu_per_frame is None else int(imu_per_frame)
+    traj, replay_start = make_trajectory(preset, seconds, seed, start_s, None if data_dir is None else Path(data_dir))
+    n = int(np.floor(seconds * fps + 1e-6)) + 1
+    times = np.arange(n) / fps
+    T_bc = rig.T_body_cam
+    T_wc = traj.T_world_body(times) @ T_bc
+    path = _scene_path(traj, T_bc)
+    scene = street_scene(path, seed + 7919) if rig.layout == "street" else room_scene(path, seed + 7919)
+    imu = synthesize_imu(traj, 0.0, float(times[-1]), fps * kpf, noise, seed + 104729)
+    K = intrinsics(height, width, rig.focal_per_width)
+    if exposure_jitter:
+        rng = np.random.default_rng(seed + 3)
+        gains = 1.0 + 0.1 * np.sin(2 * np.pi * times / rng.uniform(3, 10) + rng.uniform(0, 6.3)) + rng.normal(0, 0.02, n)
+    else:
+        gains = np.ones(n)
+    cache: dict[int, tuple[NDArray, NDArray]] = {}
+
+    def render(i: int) -> tuple[NDArray, NDArray]:
+        if i not in cache:
+            cache[i] = render_frame(scene, T_wc[i], K, height, width, float(gains[i]))
+        return cache[i]
+
+    seq = SyntheticSequence(
+        name=name or f"{preset}_s{seed}",
+        times_s=times,
+        T_world_cam=T_wc,
+        imu=imu.imu,
+        T_bc=T_bc,
+        K=K,
+        image_size=(height, width),
+        rgb_loader=lambda i: render(i)[0],
+        depth_loader=lambda i: render(i)[1],
+        gt_world_gravity_aligned=True,
+        cache_images=False,  # the renderer's own cache holds both
+    )
+    seq.trajectory, seq.scene = traj, scene
+    seq.gyro_bias_rad_s, seq.acc_bias_m_s2 = imu.gyro_bias_rad_s, imu.acc_bias_m_s2
+    seq.frame_rate_hz, seq.imu_rate_hz, seq.preset, seq.replay_start_s = fps, fps * kpf, preset, replay_start
+    return seq
