@@ -18,8 +18,12 @@ Parameter groups (the paper's schedule): stage 1 trains :meth:`frontend_paramete
 and trains ``decoder_parameters("dual")``.  The front-end is the RGB/depth encoders, the
 visual fusion and the raw inertial encoder; the AGE encoder belongs to the decoder groups,
 because the paper trains "the dual-stream LSTM and the AGE module" after the front-end.
-The single branch takes the AGE feature when ``use_age`` (so the "w/o DB" ablation keeps
-AGE), the raw one otherwise.
+
+Which inertial feature the single branch takes (:attr:`DBVIO.single_inertial`): in a DB
+model it is the stage-1 scaffold and takes the raw f~_i, so stage 1 trains the raw
+encoder that stage 2 then freezes (AGE is trained only in stage 2, as in the paper); in a
+"w/o DB" model (``use_db=False``) it is the final decoder and takes the AGE feature f_i
+when ``use_age``; the raw encoder is then unused and left out of the parameter groups.
 """
 
 from __future__ import annotations
@@ -79,6 +83,16 @@ class DBVIO(nn.Module):
             raise InputError("decoder 'dual' needs ModelConfig.use_db=True; this model has the single LSTM only")
         return d
 
+    @property
+    def single_inertial(self) -> str:
+        """``"age"`` or ``"raw"``: the inertial feature of the single branch (module docstring)."""
+        return "age" if (self.cfg.use_age and not self.cfg.use_db) else "raw"
+
+    @property
+    def uses_raw_inertial(self) -> bool:
+        """False only for use_db=False, use_age=True, where no branch consumes f~_i."""
+        return self.cfg.use_db or not self.cfg.use_age
+
     def _ref(self) -> Tensor:
         return self.branch_single.head[-1].weight
 
@@ -106,11 +120,17 @@ class DBVIO(nn.Module):
         f_raw = self.inertial_raw(imu)
         if self.inertial_age is None:
             return f_raw, f_raw
+        return self.encode_age(imu, phi), f_raw
+
+    def encode_age(self, imu: Tensor, phi: Tensor | None) -> Tensor:
+        """AGE encoding f_i of ``[imu, phi]`` (B, k+1, 9); needs ``use_age``."""
+        if self.inertial_age is None:
+            raise InputError("encode_age: this model has no AGE encoder (use_age=False)")
         if phi is None:
             raise InputError("phi (AGE attitude, (B, k+1, 3)) is required: this model uses AGE (use_age=True)")
         if phi.shape[:-1] != imu.shape[:-1] or phi.shape[-1] != 3:
             raise InputError(f"phi: expected {tuple(imu.shape[:-1]) + (3,)}, got {tuple(phi.shape)}")
-        return self.inertial_age(torch.cat([imu, phi], -1)), f_raw
+        return self.inertial_age(torch.cat([imu, phi], -1))
 
     def initial_state(self, batch: int, decoder: str | None = None) -> State:
         """Zero state: ``(h_r, c_r, h_t, c_t)`` for "dual", ``(h, c)`` for "single", each (layers, B, hidden)."""
@@ -136,15 +156,15 @@ class DBVIO(nn.Module):
             raise StateError(f"decoder {d!r} needs a state of {n} tensors, got {type(state).__name__} "
                              f"of length {len(state) if isinstance(state, (tuple, list)) else '?'}")
         f_v = self.encode_visual(rgb_pair, depth_pair)
+        if d == "single":
+            f_i = self.encode_age(imu, phi) if self.single_inertial == "age" else self.inertial_raw(imu)
+            pose, h, c = self.branch_single(f_v, f_i, *state)
+            return pose, (h, c)
         f_i_rot, f_i_trans = self.encode_inertial(imu, phi)
-        if d == "dual":
-            h_r, c_r, h_t, c_t = state
-            rot, h_r, c_r = self.branch_rot(f_v, f_i_rot, h_r, c_r)
-            trans, h_t, c_t = self.branch_trans(f_v, f_i_trans, h_t, c_t)
-            return torch.cat([rot, trans], -1), (h_r, c_r, h_t, c_t)
-        h, c = state
-        pose, h, c = self.branch_single(f_v, f_i_rot, h, c)
-        return pose, (h, c)
+        h_r, c_r, h_t, c_t = state
+        rot, h_r, c_r = self.branch_rot(f_v, f_i_rot, h_r, c_r)
+        trans, h_t, c_t = self.branch_trans(f_v, f_i_trans, h_t, c_t)
+        return torch.cat([rot, trans], -1), (h_r, c_r, h_t, c_t)
 
     # ------------------------------------------------------------------ sequence
     def forward(
@@ -185,15 +205,18 @@ class DBVIO(nn.Module):
 
     # ------------------------------------------------------------------ staged training
     def frontend_modules(self) -> list[nn.Module]:
-        """RGB encoder, depth encoder (DGF), visual fusion, raw inertial encoder."""
-        mods: list[nn.Module | None] = [self.rgb_encoder, self.depth_encoder, self.visual_fusion, self.inertial_raw]
+        """RGB encoder, depth encoder (DGF), visual fusion, raw inertial encoder (where used)."""
+        mods: list[nn.Module | None] = [self.rgb_encoder, self.depth_encoder, self.visual_fusion]
+        mods.append(self.inertial_raw if self.uses_raw_inertial else None)
         return [m for m in mods if m is not None]
 
     def decoder_modules(self, decoder: str | None = None) -> list[nn.Module]:
-        """AGE encoder (if any) and the branches of ``decoder``."""
+        """The branches of ``decoder`` and the AGE encoder where that decoder uses it."""
         d = self._decoder(decoder)
-        mods: list[nn.Module | None] = [self.inertial_age]
-        mods += [self.branch_rot, self.branch_trans] if d == "dual" else [self.branch_single]
+        if d == "dual":
+            mods: list[nn.Module | None] = [self.inertial_age, self.branch_rot, self.branch_trans]
+        else:
+            mods = [self.inertial_age if self.single_inertial == "age" else None, self.branch_single]
         return [m for m in mods if m is not None]
 
     def frontend_parameters(self) -> Iterator[nn.Parameter]:

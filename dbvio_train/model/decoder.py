@@ -35,13 +35,17 @@ class LSTMStepCell(nn.Module):
         """Shape of ``h`` and of ``c``: ``(layers, batch, hidden)``."""
         return (self.num_layers, batch, self.hidden_size)
 
-    def forward(self, x: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def _check_state(self, x: Tensor, h: Tensor, c: Tensor) -> None:
         expected = self.state_shape(x.shape[0])
         if tuple(h.shape) != expected or tuple(c.shape) != expected:
             raise InputError(
                 f"LSTMStepCell: h and c must have shape {expected} (layers, B, hidden), "
                 f"got {tuple(h.shape)} and {tuple(c.shape)}"
             )
+
+    def forward(self, x: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        if not torch.jit.is_tracing():  # a traced check would freeze the batch size into the graph
+            self._check_state(x, h, c)
         hs, cs = [], []
         inp = x
         for i, cell in enumerate(self.cells):

@@ -1,8 +1,10 @@
 """Visual Fusion Module (VFM) of Depth-Guided Fusion: two feature maps -> f_v.
 
-With DGF the RGB and depth maps are concatenated on channels and fused by two 3x3 conv
-layers (BatchNorm, LeakyReLU) back to the RGB map's width, so appearance and geometry
-cues mix locally before the flatten + linear that produces ``f_v`` (the VS-VIO visual head).
+With DGF the RGB and depth maps are concatenated on channels and fused by a 1x1 conv
+(mixes the two modalities at each location, back to the RGB map's width) and a 3x3 conv
+(spatial context), both BatchNorm + LeakyReLU, before the flatten + linear that produces
+``f_v`` (the VS-VIO visual head).  1x1 first keeps the paper config's fusion at ~11 M
+parameters instead of ~28 M for two 3x3 convs on 2048 channels.
 Without DGF the same conv/flatten/linear runs on the RGB map alone, so the ablation
 differs only in the depth input.
 """
@@ -23,7 +25,7 @@ class VisualFusion(nn.Module):
         self.use_depth = bool(use_depth)
         in_ch = channels * (2 if self.use_depth else 1)
         self.fuse = nn.Sequential(
-            nn.Conv2d(in_ch, channels, kernel_size=3, padding=1, bias=False),
+            nn.Conv2d(in_ch, channels, kernel_size=1, bias=False),
             nn.BatchNorm2d(channels),
             nn.LeakyReLU(0.1, inplace=True),
             nn.Conv2d(channels, channels, kernel_size=3, padding=1, bias=False),
