@@ -92,7 +92,8 @@ def build_pieces(model: DBVIO, decoder: str | None = None, batch: int = 2, seed:
     layers, hidden = cfg.lstm_layers, cfg.hidden_size
     branches = [("branch_rot", model.branch_rot, rot_feat, "rotvec", "rot"),
                 ("branch_trans", model.branch_trans, "f_raw", "trans", "trans")] if d == "dual" else \
-               [("branch_single", model.branch_single, rot_feat, "pose", "single")]
+               [("branch_single", model.branch_single, "f_age" if model.single_inertial == "age" else "f_raw",
+                 "pose", "single")]
     for name, mod, feat, out, tag in branches:
         ex = (rnd(batch, cfg.visual_dim), rnd(batch, cfg.imu_dim),
               rnd(layers, batch, hidden) * 0.5, rnd(layers, batch, hidden) * 0.5)
