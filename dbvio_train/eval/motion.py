@@ -12,7 +12,7 @@ From ground-truth poses (no model involved):
    structure, not rad/s versus m/s;
 3. Welch PSD per axis (:func:`scipy.signal.welch`); the fraction of energy below
    ``cutoff_hz`` (0.5 Hz) is the in-band power summed over the three axes over the total;
-4. normalised autocorrelation (biased estimator, ``acf[0] = 1``) averaged over the axes;
+4. normalised autocorrelation (biased estimator, ``acf[0] = 1``) averaged over the axes that vary;
    the lag where it first drops below 0.5, linearly interpolated between samples, searched
    over ``window_s`` (10 s); ``None`` when it stays above within the window ("> window").
 
@@ -184,6 +184,14 @@ def first_lag_below(acf: ArrayLike, dt_s: float, threshold: float = ACF_THRESHOL
     return float((k - 1 + frac) * dt_s)
 
 
+def _mean_acf(x: NDArray[np.float64], max_lag: int) -> NDArray[np.float64]:
+    """ACF averaged over the axes that move (a constant axis has no correlation to speak of)."""
+    active = x.std(axis=0) > 0
+    if not np.any(active):
+        raise InputError("no axis varies: the motion is constant")
+    return autocorrelation(x[:, active], max_lag).mean(axis=1)
+
+
 def motion_dynamics(
     times_s: ArrayLike,
     T_world_cam: ArrayLike,
@@ -208,8 +216,8 @@ def motion_dynamics(
     freqs, rot_psd = welch(rot, fs=fs, nperseg=nperseg, axis=0)
     _, trans_psd = welch(trans, fs=fs, nperseg=nperseg, axis=0)
     max_lag = int(round(window_s * fs))
-    rot_acf = autocorrelation(rot, max_lag).mean(axis=1)
-    trans_acf = autocorrelation(trans, max_lag).mean(axis=1)
+    rot_acf = _mean_acf(rot, max_lag)
+    trans_acf = _mean_acf(trans, max_lag)
     return MotionDynamics(
         rate_hz=fs,
         cutoff_hz=float(cutoff_hz),
