@@ -137,7 +137,7 @@ def plot_motion_dynamics(
     items = list(analyses.items()) if isinstance(analyses, Mapping) else list(analyses)
     if not items:
         raise InputError("no motion analyses to plot")
-    fig, axs = plt.subplots(len(items), 2, figsize=(11, 3.6 * len(items)), squeeze=False)
+    fig, axs = plt.subplots(len(items), 2, figsize=(11, 3.8 * len(items)), squeeze=False, constrained_layout=True)
     for row, (name, m) in enumerate(items):
         ax_p, ax_a = axs[row]
         f = m.freqs_hz[1:]  # skip DC for the log axis
