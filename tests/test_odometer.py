@@ -1,0 +1,124 @@
+"""The streaming odometer vs the torch sequence forward, state snapshot/restore, first step, threads."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from dbvio_runtime import Odometer, StepResult  # noqa: E402
+from dbvio_runtime.geometry import accumulate_poses, se3_exp_rt, se3_to_rotvec_trans  # noqa: E402
+from dbvio_runtime.imu import gravity_alignment  # noqa: E402
+from runtime_streams import R_BC, exported_tiny, make_stream, run_odometer, torch_reference_poses  # noqa: E402
+
+R0 = np.eye(3)
+
+
+@pytest.fixture(scope="session")
+def full(tmp_path_factory):
+    return exported_tiny(tmp_path_factory.mktemp("models"))
+
+
+@pytest.fixture(scope="module")
+def stream():
+    return make_stream(101)
+
+
+def test_streaming_matches_torch_forward_over_100_steps(full, stream):
+    model, root = full
+    odo = Odometer.from_dir(root, threads=1)
+    results = run_odometer(odo, stream, R_world_cam0=R0)
+    ref = torch_reference_poses(model, stream, R0, R_BC, odo.manifest.depth_normalisation)
+    assert ref.shape == (100, 6)
+    got = np.array([np.concatenate([r.rotvec, r.trans]) for r in results[1:]])
+    assert np.abs(got - ref).max() <= 1e-4
+    # the deltas are the exponentials of the outputs, and the pose their product
+    np.testing.assert_allclose(se3_to_rotvec_trans(np.array([r.delta for r in results[1:]])), got, atol=1e-9)
+    ref_traj = accumulate_poses(se3_exp_rt(ref))
+    got_traj = np.array([r.pose for r in results])
+    assert np.abs(got_traj[:, :3, 3] - ref_traj[:, :3, 3]).max() <= 1e-3
+    assert np.abs(got_traj[:, :3, :3] - ref_traj[:, :3, :3]).max() <= 1e-3
+    # the outputs are input dependent (a constant network would make this test vacuous)
+    assert got.std(axis=0).min() > 1e-4
+    times, poses = odo.trajectory
+    np.testing.assert_array_equal(times, stream.frame_times_s)
+    np.testing.assert_array_equal(poses, got_traj)
+
+
+def test_first_step_initialises_from_gravity(full, stream):
+    _, root = full
+    odo = Odometer.from_dir(root, threads=1)
+    r = odo.step(stream.frames[0], stream.blocks[0], timestamp=float(stream.frame_times_s[0]),
+                 depth=stream.depths[0])
+    assert isinstance(r, StepResult) and r.index == 0
+    np.testing.assert_array_equal(r.delta, np.eye(4))
+    np.testing.assert_array_equal(r.pose, np.eye(4))
+    np.testing.assert_allclose(r.attitude, gravity_alignment(stream.blocks[0][:, 4:7]) @ R_BC, atol=1e-12)
+    with pytest.raises(ValueError):
+        r.pose[0, 0] = 2.0  # results are read-only
+
+
+def test_timestamp_defaults_to_last_imu_sample(full, stream):
+    _, root = full
+    odo = Odometer.from_dir(root, threads=1)
+    r0 = odo.step(stream.frames[0], stream.blocks[0], depth=stream.depths[0], R_world_cam0=R0)
+    r1 = odo.step(stream.frames[1], stream.blocks[1], depth=stream.depths[1])
+    assert r0.timestamp == stream.blocks[0][-1, 0] and r1.timestamp == stream.blocks[1][-1, 0]
+
+
+def test_state_snapshot_restores_exactly_and_reset_restarts(full, stream):
+    _, root = full
+    odo = Odometer.from_dir(root, threads=1)
+    first = run_odometer(odo, make_stream(12, seed=3), R_world_cam0=R0)
+    snap = odo.state()
+    cont = make_stream(30, seed=3)
+    later = [odo.step(cont.frames[i], cont.blocks[i], float(cont.frame_times_s[i]), cont.depths[i])
+             for i in range(12, 20)]
+    odo.load_state(snap)
+    again = [odo.step(cont.frames[i], cont.blocks[i], float(cont.frame_times_s[i]), cont.depths[i])
+             for i in range(12, 20)]
+    for a, b in zip(later, again):
+        np.testing.assert_array_equal(a.pose, b.pose)
+        np.testing.assert_array_equal(a.attitude, b.attitude)
+        assert a.index == b.index
+    odo.reset()
+    assert odo.trajectory[0].size == 0
+    redo = run_odometer(odo, make_stream(12, seed=3), R_world_cam0=R0)
+    for a, b in zip(first, redo):
+        np.testing.assert_array_equal(a.pose, b.pose)
+
+
+def test_two_odometers_in_two_threads_match_running_alone(full):
+    _, root = full
+    streams = [make_stream(15, seed=s) for s in (5, 6)]
+    alone = [[r.pose for r in run_odometer(Odometer.from_dir(root, threads=1), s, R0)] for s in streams]
+    out: dict[int, list] = {}
+
+    def work(k: int) -> None:
+        out[k] = [r.pose for r in run_odometer(Odometer.from_dir(root, threads=1), streams[k], R0)]
+
+    ts = [threading.Thread(target=work, args=(k,)) for k in (0, 1)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    for k in (0, 1):
+        np.testing.assert_array_equal(np.array(out[k]), np.array(alone[k]))
+
+
+def test_trajectory_files_round_trip(full, tmp_path):
+    from dbvio_runtime.trajectory_io import read_kitti, read_tum
+
+    _, root = full
+    odo = Odometer.from_dir(root, threads=1)
+    run_odometer(odo, make_stream(8, seed=2), R0)
+    times, poses = odo.trajectory
+    odo.write_trajectory(tmp_path / "t.txt", "tum")
+    odo.write_trajectory(tmp_path / "k.txt", "kitti")
+    tum = read_tum(tmp_path / "t.txt")
+    np.testing.assert_allclose(tum.times_s, times, atol=1e-9)
+    np.testing.assert_allclose(tum.T_world_cam, poses, atol=1e-6)
+    np.testing.assert_allclose(read_kitti(tmp_path / "k.txt").T_world_cam, poses, atol=1e-6)
