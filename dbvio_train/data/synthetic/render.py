@@ -56,30 +56,48 @@ def render_frame(
     t_best[t_best * ray_len > MAX_RANGE_M] = np.inf
     hit = np.full(n_px, -1, dtype=np.int64)  # -1 ground/sky, else quad index
 
-    # quads: cull, then intersect all remaining at once
+    # quads: cull by distance, then ray-test only the pixels inside each quad's projected box
     rel_c = scene.centre - c
-    dist = np.linalg.norm(rel_c, axis=1)
-    keep = (dist - scene.radius < MAX_RANGE_M) & (rel_c @ R[:, 2] > -scene.radius)
+    keep = (np.linalg.norm(rel_c, axis=1) - scene.radius < MAX_RANGE_M) & (rel_c @ R[:, 2] > -scene.radius)
     qidx = np.flatnonzero(keep)
     if qidx.size:
-        O = (scene.origin[qidx] - c).astype(np.float32)
-        N = scene.normal[qidx].astype(np.float32)
-        U = scene.u_axis[qidx].astype(np.float32)
-        V = scene.v_axis[qidx].astype(np.float32)
-        size = scene.size[qidx].astype(np.float32)
-        den = d @ N.T
-        num = np.sum(O * N, axis=1)
+        corners = scene.origin[qidx, None, :] + np.stack(
+            [np.zeros((qidx.size, 3)), scene.size[qidx, :1] * scene.u_axis[qidx],
+             scene.size[qidx, :1] * scene.u_axis[qidx] + scene.size[qidx, 1:] * scene.v_axis[qidx],
+             scene.size[qidx, 1:] * scene.v_axis[qidx]], 1)
+        pc = (corners - c) @ R  # (Q, 4, 3) camera frame
+        z = pc[..., 2]
         with np.errstate(divide="ignore", invalid="ignore"):
-            t = num[None, :] / den
-            a = t * (d @ U.T) - np.sum(O * U, axis=1)[None, :]
-            b = t * (d @ V.T) - np.sum(O * V, axis=1)[None, :]
-        ok = (t > NEAR_M) & (a >= 0) & (a <= size[:, 0]) & (b >= 0) & (b <= size[:, 1])
-        t = np.where(ok, t, np.inf)
-        j = np.argmin(t, axis=1)
-        tq = t[np.arange(n_px), j]
-        closer = tq < t_best
-        t_best = np.where(closer, tq, t_best)
-        hit = np.where(closer, qidx[j], hit)
+            px = fx * pc[..., 0] / z + cx
+            py = fy * pc[..., 1] / z + cy
+        t_img = t_best.reshape(height, width)
+        hit_img = hit.reshape(height, width)
+        d_img = d.reshape(height, width, 3)
+        for n_q, q in enumerate(qidx):
+            zq = z[n_q]
+            if np.all(zq < NEAR_M):
+                continue
+            if np.any(zq < NEAR_M):  # straddles the camera plane: test the whole image
+                r0, r1, c0, c1 = 0, height, 0, width
+            else:
+                c0 = max(int(np.floor(px[n_q].min())), 0)
+                c1 = min(int(np.ceil(px[n_q].max())) + 1, width)
+                r0 = max(int(np.floor(py[n_q].min())), 0)
+                r1 = min(int(np.ceil(py[n_q].max())) + 1, height)
+                if c0 >= c1 or r0 >= r1:
+                    continue
+            o = (scene.origin[q] - c).astype(np.float32)
+            nrm, uax, vax = (scene.normal[q].astype(np.float32), scene.u_axis[q].astype(np.float32),
+                             scene.v_axis[q].astype(np.float32))
+            blk = d_img[r0:r1, c0:c1]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = np.float32(o @ nrm) / (blk @ nrm)
+                a = t * (blk @ uax) - np.float32(o @ uax)
+                b = t * (blk @ vax) - np.float32(o @ vax)
+            tb = t_img[r0:r1, c0:c1]
+            ok = (t > NEAR_M) & (t < tb) & (a >= 0) & (a <= scene.size[q, 0]) & (b >= 0) & (b <= scene.size[q, 1])
+            tb[ok] = t[ok]
+            hit_img[r0:r1, c0:c1][ok] = q
 
     finite = np.isfinite(t_best)
     depth = np.where(finite, t_best, 0.0).astype(np.float32)

@@ -197,7 +197,7 @@ def room_scene(cam_xyz: NDArray, seed: int) -> Scene:
                    (length / n_panels, height + 0.5), kind, scale * 0.6, rgb)
     pts = cam_xyz[:, :2]
     area = float(np.prod(hi - lo))
-    for _ in range(int(area / 4.0)):
+    for _ in range(int(min(area / 10.0, 40))):
         cxy = rng.uniform(lo + 0.5, hi - 0.5)
         pillar = rng.uniform() < 0.3
         w = rng.uniform(0.2, 0.5) if pillar else rng.uniform(0.4, 1.5)

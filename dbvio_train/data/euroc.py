@@ -1,0 +1,185 @@
+"""EuRoC ASL loader: ``<seq>/mav0/{cam0, imu0, state_groundtruth_estimate0[, depth0]}`` -> `Sequence`.
+
+* cam0/data.csv ``timestamp [ns], filename``; images gray or colour (returned as RGB).
+* imu0/data.csv ``timestamp, w_xyz (gyro first), a_xyz``; body = IMU frame.
+* state_groundtruth_estimate0/data.csv ``timestamp, p_xyz, q_wxyz, ...`` -- the BODY pose in a
+  gravity-aligned world; the camera pose is ``T_world_body @ T_BS(cam0)`` (``T_BS`` of imu0,
+  when not identity, is taken out: ``T_bc = inv(T_BS_imu) @ T_BS_cam``).
+* GT is interpolated to the image times (position linear, rotation slerp) and the frames are
+  trimmed to where GT and IMU both cover them (EuRoC's GT starts after the images).
+* optional depth0/data.csv + ``.npy`` (float32 metres) or 16-bit ``.png`` (millimetres).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from dbvio_runtime.errors import DataFormatError
+from dbvio_runtime.geometry import quat_wxyz_to_matrix, se3_from_rt, se3_inverse, so3_exp, so3_log
+
+from .formats import parse_floats, parse_ns, read_rows, require_dir, require_file
+from .sequence import Sequence
+
+#: frames between two GT samples further apart than this are not interpolated (s)
+MAX_GT_GAP_S = 0.1
+
+
+def read_sensor_yaml(path: Path) -> dict:
+    require_file(path, "sensor.yaml")
+    text = "\n".join(line for line in path.read_text().splitlines() if not line.startswith("%"))  # OpenCV header
+    try:
+        doc = yaml.safe_load(text) or {}
+    except yaml.YAMLError as e:
+        raise DataFormatError(f"invalid YAML: {e}", path) from None
+    return doc
+
+
+def _T_BS(doc: dict, path: Path) -> np.ndarray:
+    try:
+        data = np.asarray(doc["T_BS"]["data"], dtype=np.float64)
+    except (KeyError, TypeError, ValueError):
+        raise DataFormatError("T_BS with 16 'data' values expected", path) from None
+    if data.size != 16 or not np.all(np.isfinite(data)):
+        raise DataFormatError(f"T_BS needs 16 finite values, got {data.size}", path)
+    return data.reshape(4, 4)
+
+
+def _read_image_list(csv: Path) -> tuple[np.ndarray, list[Path]]:
+    rows, lines = read_rows(csv, 2, delimiter=",")
+    ts = parse_ns(csv, rows, lines)
+    return ts, [csv.parent / "data" / r[1] for r in rows]
+
+
+def interpolate_poses(t_query_ns: np.ndarray, t_ns: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """Poses at ``t_query_ns`` (inside ``t_ns``): position linear, rotation slerp on SO(3)."""
+    j = np.clip(np.searchsorted(t_ns, t_query_ns, side="right") - 1, 0, len(t_ns) - 2)
+    f = ((t_query_ns - t_ns[j]) / (t_ns[j + 1] - t_ns[j]).astype(np.float64))[:, None]
+    p = T[j, :3, 3] * (1 - f) + T[j + 1, :3, 3] * f
+    R0 = T[j, :3, :3]
+    dR = so3_log(np.swapaxes(R0, -1, -2) @ T[j + 1, :3, :3])
+    return se3_from_rt(R0 @ so3_exp(dR * f), p)
+
+
+def _imread_rgb(path: Path) -> np.ndarray:
+    import cv2
+
+    if not path.is_file():
+        raise DataFormatError("missing image", path)
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DataFormatError("cannot decode image (corrupt or not an image)", path)
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    if img.ndim == 2:
+        return np.repeat(img[:, :, None], 3, axis=2)
+    return np.ascontiguousarray(img[:, :, 2::-1]) if img.shape[2] >= 3 else np.repeat(img[:, :, :1], 3, axis=2)
+
+
+def _read_depth(path: Path) -> np.ndarray:
+    if not path.is_file():
+        raise DataFormatError("missing depth file", path)
+    if path.suffix == ".npy":
+        try:
+            d = np.load(path)
+        except (ValueError, OSError) as e:
+            raise DataFormatError(f"cannot read depth .npy: {e}", path) from None
+        return np.asarray(d, dtype=np.float32)
+    import cv2
+
+    d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if d is None or d.dtype != np.uint16:
+        raise DataFormatError("depth PNG must be 16-bit millimetres", path)
+    return d.astype(np.float32) * np.float32(1e-3)
+
+
+def load_euroc(seq_dir: str | Path, name: str | None = None, cache_images: bool = False) -> Sequence:
+    """Read one EuRoC ASL sequence folder (the one holding ``mav0``, or ``mav0`` itself)."""
+    root = Path(seq_dir)
+    mav = root if root.name == "mav0" else root / "mav0"
+    require_dir(mav, "mav0 folder")
+    cam, imu_dir, gt_dir = mav / "cam0", mav / "imu0", mav / "state_groundtruth_estimate0"
+    for p in (cam, imu_dir, gt_dir):
+        require_dir(p)
+    cam_ts, cam_files = _read_image_list(require_file(cam / "data.csv"))
+    cam_yaml = read_sensor_yaml(cam / "sensor.yaml")
+    T_B_cam = _T_BS(cam_yaml, cam / "sensor.yaml")
+    imu_yaml_path = imu_dir / "sensor.yaml"
+    T_B_imu = _T_BS(read_sensor_yaml(imu_yaml_path), imu_yaml_path) if imu_yaml_path.is_file() else np.eye(4)
+    T_bc = se3_inverse(T_B_imu) @ T_B_cam
+    try:
+        fu, fv, cu, cv = [float(x) for x in cam_yaml["intrinsics"]]
+        w, h = [int(x) for x in cam_yaml["resolution"]]
+    except (KeyError, TypeError, ValueError):
+        raise DataFormatError("needs 'intrinsics: [fu, fv, cu, cv]' and 'resolution: [W, H]'", cam / "sensor.yaml") from None
+    K = np.array([[fu, 0, cu], [0, fv, cv], [0, 0, 1.0]])
+
+    imu_csv = require_file(imu_dir / "data.csv")
+    rows, lines_imu = read_rows(imu_csv, 7, delimiter=",")
+    imu_ns = parse_ns(imu_csv, rows, lines_imu)
+    imu_vals = parse_floats(imu_csv, rows, lines_imu, start_col=1)
+    gt_csv = require_file(gt_dir / "data.csv")
+    rows, lines = read_rows(gt_csv, 8, delimiter=",", min_cols=True)
+    gt_ns = parse_ns(gt_csv, rows, lines)
+    gt = parse_floats(gt_csv, rows, lines, start_col=1)
+    T_wb = se3_from_rt(quat_wxyz_to_matrix(gt[:, 3:7]), gt[:, 0:3])
+
+    # frames covered by GT and IMU
+    keep = (cam_ts >= max(gt_ns[0], imu_ns[0])) & (cam_ts <= min(gt_ns[-1], imu_ns[-1]))
+    idx = np.flatnonzero(keep)
+    if idx.size < 2:
+        raise DataFormatError(
+            f"fewer than 2 frames inside the GT [{gt_ns[0]}, {gt_ns[-1]}] and IMU [{imu_ns[0]}, {imu_ns[-1]}] ns ranges",
+            cam / "data.csv")
+    t_frames = cam_ts[idx]
+    j = np.clip(np.searchsorted(gt_ns, t_frames, side="right") - 1, 0, len(gt_ns) - 2)
+    gaps = (gt_ns[j + 1] - gt_ns[j]) * 1e-9
+    if np.any(gaps > MAX_GT_GAP_S):
+        b = int(np.argmax(gaps > MAX_GT_GAP_S))
+        raise DataFormatError(f"ground truth gap of {gaps[b]:.3f} s around frame t={t_frames[b]} ns "
+                              f"(> {MAX_GT_GAP_S} s)", gt_csv, lines[j[b]])
+    inside = np.flatnonzero((imu_ns >= t_frames[0]) & (imu_ns <= t_frames[-1]))
+    if inside.size > 2:
+        lo, hi = max(inside[0] - 1, 0), min(inside[-1] + 1, len(imu_ns) - 1)
+        dt = np.diff(imu_ns[lo : hi + 1])
+        limit = max(5 * np.median(dt), 1)
+        if np.any(dt > limit):
+            b = int(np.argmax(dt > limit)) + lo
+            raise DataFormatError(f"IMU gap of {dt[b - lo] * 1e-9:.4f} s: the IMU does not cover the frame interval "
+                                  f"around t={imu_ns[b]} ns", imu_csv, lines_imu[b + 1])
+    T_wc = interpolate_poses(t_frames, gt_ns, T_wb) @ T_bc
+    # times relative to the first IMU sample keep float64 seconds at ns precision
+    t0_ns = int(imu_ns[0])
+    times_s = (t_frames - t0_ns) * 1e-9
+    imu = np.c_[(imu_ns - t0_ns) * 1e-9, imu_vals]
+    frame_files = [cam_files[i] for i in idx]
+
+    depth_loader = None
+    dep = mav / "depth0"
+    if dep.is_dir():
+        d_ts, d_files = _read_image_list(require_file(dep / "data.csv"))
+        by_ts = dict(zip(d_ts.tolist(), d_files))
+        missing = [int(t) for t in t_frames if int(t) not in by_ts]
+        if missing:
+            raise DataFormatError(f"no depth for frame timestamp {missing[0]} ns ({len(missing)} frames)", dep / "data.csv")
+        depth_files = [by_ts[int(t)] for t in t_frames]
+        depth_loader = lambda i: _read_depth(depth_files[i])  # noqa: E731
+
+    seq = Sequence(
+        name=name or root.name,
+        times_s=times_s,
+        T_world_cam=T_wc,
+        imu=imu,
+        T_bc=T_bc,
+        K=K,
+        image_size=(h, w),
+        rgb_loader=lambda i: _imread_rgb(frame_files[i]),
+        depth_loader=depth_loader,
+        gt_world_gravity_aligned=True,
+        cache_images=cache_images,
+    )
+    seq.time_origin_ns = t0_ns
+    seq.frame_files = frame_files
+    return seq

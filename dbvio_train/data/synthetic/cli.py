@@ -1,0 +1,53 @@
+"""``dbvio-synth``: generate a named synthetic dataset in EuRoC ASL layout (one folder per sequence)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from .world import PRESETS, make_sequence
+
+
+def _one(args_tuple):
+    preset, seconds, height, width, seed, out, exposure = args_tuple
+    from .writer import write_euroc
+
+    seq = make_sequence(preset, seconds=seconds, height=height, width=width, seed=seed, exposure_jitter=exposure)
+    write_euroc(seq, out)
+    return seq.name, len(seq)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="dbvio-synth", description=__doc__)
+    ap.add_argument("--preset", choices=PRESETS, default="car")
+    ap.add_argument("--sequences", type=int, default=8)
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--height", type=int, default=64)
+    ap.add_argument("--width", type=int, default=128)
+    ap.add_argument("--seed", type=int, default=0, help="sequence i uses seed + i")
+    ap.add_argument("--exposure-jitter", action="store_true")
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--out", type=Path, required=True)
+    a = ap.parse_args(argv)
+    from tqdm import tqdm
+
+    jobs = [(a.preset, a.seconds, a.height, a.width, a.seed + i, a.out / f"{a.preset}_{i:02d}", a.exposure_jitter)
+            for i in range(a.sequences)]
+    a.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    if a.workers > 1:
+        from multiprocessing import Pool
+
+        with Pool(a.workers) as pool:
+            results = list(tqdm(pool.imap(_one, jobs), total=len(jobs), desc="sequences"))
+    else:
+        results = [_one(j) for j in tqdm(jobs, desc="sequences")]
+    frames = sum(n for _, n in results)
+    (a.out / "dataset.json").write_text(json.dumps({
+        "preset": a.preset, "sequences": [f"{a.preset}_{i:02d}" for i in range(a.sequences)], "seconds": a.seconds,
+        "height": a.height, "width": a.width, "seed": a.seed, "layout": "EuRoC ASL (depth0: float32 .npy metres)",
+    }, indent=2))
+    print(f"wrote {len(results)} sequences, {frames} frames in {time.time() - t0:.1f} s to {a.out}")
+    return 0
