@@ -64,6 +64,19 @@ def all_gather_objects(ctx: DistContext, obj: Any) -> list[Any]:
     return out
 
 
+def broadcast_buffers(ctx: DistContext, module: torch.nn.Module) -> None:
+    """Give every rank rank 0's buffers (batch-norm statistics).
+
+    DDP syncs buffers from rank 0 at the start of each forward, so after the last forward
+    each rank holds its own local statistics; this makes the final model on every rank
+    equal to the checkpoint rank 0 writes.
+    """
+    if not ctx.distributed:
+        return
+    for b in module.buffers():
+        dist.broadcast(b.data, src=0)
+
+
 def mean_across_ranks(ctx: DistContext, values: dict[str, float]) -> dict[str, float]:
     """Average logged scalars over ranks so rank 0 logs the global batch's loss."""
     if not ctx.distributed or not values:

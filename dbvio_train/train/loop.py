@@ -315,6 +315,7 @@ def train(
                 _copy_checkpoint(last_path, out_dir / CHECKPOINT_DIR / f"stage_{stage.name}.pt")
         if finished and ctx.is_main:
             _copy_checkpoint(last_path, out_dir / CHECKPOINT_DIR / FINAL_CHECKPOINT)
+        ddp_mod.broadcast_buffers(ctx, model)
         ddp_mod.barrier(ctx)
         log.close()
         model.eval()
