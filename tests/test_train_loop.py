@@ -179,3 +179,20 @@ def test_dbvio_eval_writes_trajectories_metrics_and_table(straight, tmp_path):
     np.testing.assert_allclose(kitti.T_world_cam, tum.T_world_cam, atol=1e-6)
     assert "t_rel (%)" in (out / "results.md").read_text()
     assert (out / f"{name}_top_view.png").stat().st_size > 0
+
+
+def test_stage_train_parts_select_parameters(cfg):
+    from dbvio_train.model import DBVIO
+    from dbvio_train.train.config import StageConfig
+    from dbvio_train.train.stages import StageError, apply_stage
+
+    model = DBVIO(cfg.model_config())
+    only = apply_stage(model, StageConfig(name="s", decoder="dual", train=("branch_rot",)))
+    assert {id(p) for p in only} == {id(p) for p in model.branch_rot.parameters()}
+    dual = apply_stage(model, StageConfig(name="s", decoder="dual", freeze_frontend=True))
+    ids = {id(p) for p in dual}
+    assert ids == {id(p) for p in model.decoder_parameters("dual")}  # AGE encoder + both branches
+    assert not ids & {id(p) for p in model.branch_single.parameters()}
+    assert all(not p.requires_grad for p in model.frontend_parameters())
+    with pytest.raises(StageError, match="unknown train part"):
+        apply_stage(model, StageConfig(name="s", train=("lstm",)))
