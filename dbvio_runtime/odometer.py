@@ -16,7 +16,11 @@ Step contract
   previous block (from its last sample at or before the previous frame time), so the
   pair's window ``[t_prev, t]`` starts covered; the block must reach ``t`` (within
   ``options.edge_tolerance_s``).  It is resampled to the manifest's ``k + 1`` samples
-  with :func:`dbvio_runtime.imu.resample_imu` (the training side's window rule).
+  with :func:`dbvio_runtime.imu.resample_imu` (the training side's window rule).  An IMU
+  dropout longer than ``options.max_imu_gap_s`` inside the interval is refused
+  (``ImuWindowError``), as is a frame interval longer than ``options.max_gap_s``
+  (``TimestampError``): after either, call :meth:`Odometer.reset` and start a new stream, or
+  skip the frame and pass its IMU block on with the next one.
 * ``timestamp`` (s): the frame time; **if None, the time of the block's last IMU sample**.
   It must increase strictly and by at most ``options.max_gap_s`` per step.
 * ``depth``: float ``(H, W)`` metres for models with DGF (or an :class:`OnnxDepthSource`
@@ -71,6 +75,9 @@ class OdometerOptions:
     max_gap_s: float = 1.0
     #: how far (s) the IMU may miss the frame interval's ends and still be served
     edge_tolerance_s: float = DEFAULT_EDGE_TOLERANCE_S
+    #: the largest gap (s) between consecutive IMU samples inside a frame interval; a longer
+    #: dropout would be bridged by linear interpolation, so the step is refused instead
+    max_imu_gap_s: float = 0.1
     #: IMU blocks with more samples than this are refused (a wedged driver, not a sensor)
     max_imu_samples: int = 100_000
     #: physically implausible magnitudes are refused before they overflow float32 graphs
@@ -326,6 +333,12 @@ class Odometer:
         if stream.shape[0] < 2:
             raise ImuWindowError(f"imu: need >= 2 samples spanning [{t_prev}, {t}] s, have {stream.shape[0]}")
         window = resample_imu(stream, t_prev, t, self._k1, edge_tolerance_s=self.options.edge_tolerance_s)
+        i0 = max(int(np.searchsorted(stream[:, 0], t_prev, side="right")) - 1, 0)
+        i1 = int(np.searchsorted(stream[:, 0], t, side="left")) + 1
+        gaps = np.diff(stream[i0:i1, 0])
+        if gaps.size and gaps.max() > self.options.max_imu_gap_s:
+            raise ImuWindowError(f"imu: a {gaps.max():.4f} s gap between samples inside [{t_prev:.6f}, {t:.6f}] s "
+                                 f"exceeds max_imu_gap_s {self.options.max_imu_gap_s}")
 
         rgb = preprocess_rgb(frame_a, self._h, self._w)
         depth_in = self._depth_input(frame_a, depth)
