@@ -16,7 +16,7 @@ def test_kitti_config_is_the_papers_setup():
     assert cfg.data.test_sequences == ("05", "07", "10")
     m = cfg.model_config()
     assert (m.height, m.width, m.imu_samples) == (256, 512, 11)
-    assert cfg.batch_size == 16 and cfg.seq_len == 11
+    assert cfg.batch_size == 16 and cfg.seq_len == 11 and cfg.device == "cuda"
     s1, s2 = cfg.stages
     assert (s1.decoder, s1.freeze_frontend) == ("single", False)
     assert (s2.decoder, s2.freeze_frontend, s2.use_age) == ("dual", True, True)

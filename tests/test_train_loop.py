@@ -196,3 +196,11 @@ def test_stage_train_parts_select_parameters(cfg):
     assert all(not p.requires_grad for p in model.frontend_parameters())
     with pytest.raises(StageError, match="unknown train part"):
         apply_stage(model, StageConfig(name="s", train=("lstm",)))
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error raised without CUDA")
+def test_cuda_device_without_cuda_is_a_clear_error(sequences, tmp_path):
+    from dbvio_train.train.loop import TrainingError
+
+    with pytest.raises(TrainingError, match="no CUDA device"):
+        train(TrainConfig.from_dict(tiny_raw(device="cuda")), tmp_path, sequences, progress=False)

@@ -38,10 +38,12 @@ class CheckpointError(DataFormatError):
 
 
 def capture_rng_state() -> dict[str, Any]:
-    """torch / numpy / Python global RNG states as weights_only-safe values."""
+    """torch (CPU, and CUDA when initialised) / numpy / Python global RNG states, weights_only-safe."""
     kind, keys, pos, has_gauss, cached = np.random.get_state()
     py_version, py_state, py_gauss = random.getstate()
+    cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_available() and torch.cuda.is_initialized() else []
     return {
+        "cuda": cuda,
         "torch": torch.get_rng_state(),
         "numpy": {
             "kind": str(kind),
@@ -57,6 +59,9 @@ def capture_rng_state() -> dict[str, Any]:
 def restore_rng_state(state: dict[str, Any]) -> None:
     """Inverse of :func:`capture_rng_state`."""
     torch.set_rng_state(state["torch"])
+    cuda = state.get("cuda") or []
+    if cuda and torch.cuda.is_available() and len(cuda) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(cuda)
     n = state["numpy"]
     np.random.set_state(
         (n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"])

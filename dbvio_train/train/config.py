@@ -22,6 +22,7 @@ from dbvio_runtime.errors import DataFormatError
 DATASET_KINDS = ("synthetic", "kitti", "euroc")
 DECODERS = ("single", "dual")
 MODEL_PRESETS = ("paper", "small")
+DEVICES = ("cpu", "cuda")
 
 
 class ConfigError(DataFormatError):
@@ -132,7 +133,8 @@ class TrainConfig:
     seq_len: int = 11  # frames per training window (seq_len - 1 relative poses)
     grad_clip_norm: float = 5.0  # 0 = off
     seed: int = 0
-    amp_bf16: bool = False
+    amp_bf16: bool = False  # bf16 autocast of the forward pass (CPU or CUDA); the loss stays fp32
+    device: str = "cpu"  # "cpu" | "cuda" (under torchrun: cuda:LOCAL_RANK, nccl)
     num_workers: int = 0
     checkpoint_every_steps: int = 0  # 0 = at the end of every epoch only
     log_every_steps: int = 1
@@ -149,6 +151,7 @@ class TrainConfig:
             raise ConfigError(f"{where}.stages: duplicate stage names {names}")
         for i, s in enumerate(self.stages):
             s.validate(f"{where}.stages[{i}]")
+        _choice(self.device, DEVICES, f"{where}.device")
         _positive(self.batch_size, f"{where}.batch_size")
         if self.seq_len < 2:
             raise ConfigError(f"{where}.seq_len must be >= 2 (frames per window), got {self.seq_len}")

@@ -33,14 +33,17 @@ class DistContext:
         return self.world_size > 1
 
 
-def init_distributed(backend: str | None = None) -> DistContext:
-    """Join the process group described by torchrun's environment variables (if any)."""
+def init_distributed(device: str = "cpu") -> DistContext:
+    """Join the process group described by torchrun's environment variables (if any):
+    gloo for CPU training, nccl for CUDA (each rank on ``cuda:LOCAL_RANK``)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
         return DistContext()
     if dist.is_initialized():
         return DistContext(dist.get_rank(), dist.get_world_size(), False)
-    backend = backend or ("nccl" if torch.cuda.is_available() else "gloo")
+    backend = "nccl" if device == "cuda" else "gloo"
+    if device == "cuda":
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
     dist.init_process_group(backend=backend)
     return DistContext(dist.get_rank(), dist.get_world_size(), True)
 
@@ -74,7 +77,7 @@ def broadcast_buffers(ctx: DistContext, module: torch.nn.Module) -> None:
     if not ctx.distributed:
         return
     for b in module.buffers():
-        dist.broadcast(b.data, src=0)
+        dist.broadcast(b.data, src=0)  # buffers live on the rank's device, as nccl needs
 
 
 def mean_across_ranks(ctx: DistContext, values: dict[str, float]) -> dict[str, float]:
@@ -83,6 +86,8 @@ def mean_across_ranks(ctx: DistContext, values: dict[str, float]) -> dict[str, f
         return values
     keys = sorted(values)
     t = torch.tensor([values[k] for k in keys], dtype=torch.float64)
+    if dist.get_backend() == "nccl":
+        t = t.cuda()
     dist.all_reduce(t)
     t /= ctx.world_size
     return {k: float(v) for k, v in zip(keys, t)}

@@ -40,6 +40,7 @@ def predict_relative_poses(model, sequence, decoder: str | None = None, window: 
     pairs = VioWindowDataset([sequence], seq_len=2, stride=1, k=cfg.imu_samples - 1, height=cfg.height,
                              width=cfg.width, use_depth=cfg.use_dgf, augment=False)
     n_pairs = len(pairs)
+    dev = next(model.parameters()).device
     was_training = model.training
     model.eval()
     try:
@@ -47,13 +48,13 @@ def predict_relative_poses(model, sequence, decoder: str | None = None, window: 
         out = []
         for a in range(0, n_pairs, window):
             items = [pairs[j] for j in range(a, min(a + window, n_pairs))]
-            rgb = torch.cat([items[0]["rgb"][:1]] + [it["rgb"][1:] for it in items])[None]
-            depth = torch.cat([items[0]["depth"][:1]] + [it["depth"][1:] for it in items])[None]
-            imu = torch.cat([it["imu"] for it in items])[None]
-            phi = torch.cat([it["phi"] for it in items])[None]
+            rgb = torch.cat([items[0]["rgb"][:1]] + [it["rgb"][1:] for it in items])[None].to(dev)
+            depth = torch.cat([items[0]["depth"][:1]] + [it["depth"][1:] for it in items])[None].to(dev)
+            imu = torch.cat([it["imu"] for it in items])[None].to(dev)
+            phi = torch.cat([it["phi"] for it in items])[None].to(dev)
             poses, state = model(rgb, depth if cfg.use_dgf else None, imu, phi if cfg.use_age else None,
                                  state=state, decoder=decoder)
-            out.append(poses[0].double().numpy())
+            out.append(poses[0].double().cpu().numpy())
     finally:
         model.train(was_training)
     return np.concatenate(out, 0)
@@ -109,6 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sequences", nargs="*", default=None, help="override the config's test sequences")
     p.add_argument("--decoder", choices=("single", "dual"), default=None, help="default: the model's")
     p.add_argument("--window", type=int, default=32, help="frame pairs per forward call (state carried)")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     p.add_argument("--no-plots", action="store_true")
     return p
 
@@ -133,6 +135,7 @@ def _run(args: argparse.Namespace) -> int:
     from .sources import build_sequences
 
     model, ckpt = load_checkpoint(args.checkpoint)
+    model.to(args.device)
     cfg = load_config(args.config) if args.config else TrainConfig.from_dict(ckpt["train_config"])
     data = cfg.data
     if args.sequences:

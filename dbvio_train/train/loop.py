@@ -259,7 +259,7 @@ def train(
 
     train_cfg.validate()
     out_dir = Path(out_dir)
-    ctx = ddp_mod.init_distributed()
+    ctx = ddp_mod.init_distributed(train_cfg.device)
     try:
         if ctx.is_main:
             (out_dir / CHECKPOINT_DIR).mkdir(parents=True, exist_ok=True)
@@ -280,6 +280,7 @@ def train(
             sequences = build_sequences(train_cfg.data, "train")
         items = SeededItems(_build_dataset(train_cfg, mcfg, sequences), train_cfg.seed)
         model = DBVIO(mcfg)
+        device = _device(train_cfg)
         meta = {
             "dataset": train_cfg.data.kind,
             "sequences": [getattr(s, "name", str(i)) for i, s in enumerate(sequences)],
@@ -294,6 +295,7 @@ def train(
             model.load_state_dict(ckpt["model"])
             position = (int(ckpt["stage"]), int(ckpt["epoch"]), int(ckpt["batch"]))
             step = int(ckpt["step"])
+        model.to(device)
         log = MetricsLog(out_dir, ctx.is_main, keep_up_to_step=step if ckpt is not None else 0)
 
         last_path = out_dir / CHECKPOINT_DIR / LAST_CHECKPOINT
@@ -318,11 +320,19 @@ def train(
         ddp_mod.broadcast_buffers(ctx, model)
         ddp_mod.barrier(ctx)
         log.close()
-        model.eval()
+        model.eval().cpu()
         path = out_dir / CHECKPOINT_DIR / (FINAL_CHECKPOINT if finished else LAST_CHECKPOINT)
         return TrainResult(path, list(log.rows), model, finished, timing)
     finally:
         ddp_mod.shutdown(ctx)
+
+
+def _device(cfg: TrainConfig) -> torch.device:
+    if cfg.device == "cpu":
+        return torch.device("cpu")
+    if not torch.cuda.is_available():
+        raise TrainingError("config device = 'cuda' but torch sees no CUDA device")
+    return torch.device("cuda", torch.cuda.current_device())
 
 
 def _copy_checkpoint(src: Path, dst: Path) -> None:
@@ -339,7 +349,10 @@ def _run_stage(
     params = apply_stage(model, stage)
     net: nn.Module = model
     if ctx.distributed:
-        net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=False)
+        dev = next(model.parameters()).device
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[dev.index] if dev.type == "cuda" else None, find_unused_parameters=False
+        )
     sampler = ddp_mod.ResumableDistributedSampler(
         items, num_replicas=ctx.world_size, rank=ctx.rank, shuffle=True, seed=_derived_seed(cfg.seed, stage_i) % 2**31
     )
@@ -354,9 +367,8 @@ def _run_stage(
         states = resume_ckpt["rng_per_rank"]
         restore_rng_state(states[ctx.rank] if ctx.rank < len(states) else states[0])
     loss_fn = loss_cls(alpha=stage.alpha, lambda1=stage.lambda1, lambda2=stage.lambda2)
-    autocast = (
-        torch.autocast("cpu", dtype=torch.bfloat16) if cfg.amp_bf16 else nullcontext()
-    )
+    device = next(model.parameters()).device
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16) if cfg.amp_bf16 else nullcontext()
     bar = None
     if progress and ctx.is_main:
         from tqdm.auto import tqdm
@@ -382,7 +394,8 @@ def _run_stage(
             sampler.set_start(first * cfg.batch_size)
             gen = torch.Generator().manual_seed(_derived_seed(cfg.seed, stage_i, epoch, ctx.rank) % 2**63)
             loader = DataLoader(items, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.num_workers,
-                                generator=gen, worker_init_fn=_worker_init, drop_last=False)
+                                generator=gen, worker_init_fn=_worker_init, drop_last=False,
+                                pin_memory=device.type == "cuda")
             model.train()
             batch_i = first
             t_data = time.perf_counter()
@@ -392,6 +405,7 @@ def _run_stage(
                 t_step = time.perf_counter()
                 timing["data_s"] += t_step - t_data
                 lr = optimizer.param_groups[0]["lr"]  # the rate this step uses
+                batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
                 parts = _train_step(net, model, batch, stage, mcfg, loss_fn, optimizer, scheduler, params, cfg, autocast)
                 n = int(batch["rgb"].shape[0])
                 timing["samples"] += n
