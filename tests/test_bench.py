@@ -1,0 +1,78 @@
+"""Benchmark harness: timing statistics, memory probes, and a --quick smoke run of benchmarks/run.py."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from benchmarks.memory import peak_rss_mb, rss_mb
+from benchmarks.timing import interleaved, summarize, time_fn
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.floats(min_value=1e-6, max_value=10.0), min_size=1, max_size=50))
+def test_summarize_matches_numpy_definitions(times_s):
+    t = summarize("x", times_s)
+    ms = np.asarray(times_s) * 1e3
+    assert t.n == len(times_s)
+    assert t.median_ms == pytest.approx(np.median(ms))
+    assert t.p90_ms == pytest.approx(np.percentile(ms, 90))
+    assert t.min_ms <= t.median_ms <= t.p90_ms + 1e-9
+
+
+def test_summarize_rejects_empty():
+    with pytest.raises(ValueError):
+        summarize("x", [])
+
+
+def test_time_fn_keeps_warmup_apart():
+    calls = []
+    t = time_fn("f", lambda: calls.append(1), repeats=4, warmup=2)
+    assert len(calls) == 6 and t.n == 4 and t.first_ms is not None
+
+
+def test_interleaved_runs_every_variant_in_blocks():
+    order: list[str] = []
+    res = interleaved({"a": lambda: order.append("a"), "b": lambda: order.append("b")}, repeats=5, block=2)
+    assert res["a"].n == res["b"].n == 5
+    timed = order[2:]  # after one warm-up call each
+    assert timed[:4] == ["a", "a", "b", "b"] and timed.count("a") == timed.count("b") == 5
+
+
+def test_rss_probes_see_an_allocation():
+    before_peak = peak_rss_mb()
+    buf = np.ones(64 * 2**20 // 8)  # 64 MiB, touched
+    now = rss_mb()
+    assert now > 0 and peak_rss_mb() >= before_peak and peak_rss_mb() >= now - 1e-6
+    assert peak_rss_mb() - before_peak > 30 or before_peak > now  # the peak rose unless it was already higher
+    del buf
+
+
+@pytest.mark.slow
+def test_quick_benchmark_run_writes_report(tmp_path):
+    out = tmp_path / "bench"
+    proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "run.py"), "--out", str(out), "--quick",
+                           "--repeats", "3", "--soak-steps", "40"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    doc = json.loads((out / "bench.json").read_text())
+    small = doc["configs"]["small"]
+    for key in ("torch_eager_ms", "torch_bf16_ms", "ort_fp32_ms", "ort_int8_ms", "floor_ms", "glue_ms", "rss_mb"):
+        assert np.isfinite(small[key]) and small[key] > 0, key
+    assert 0.0 <= small["glue_fraction"] < 1.0
+    graphs = small["breakdown"]["ort_fp32"]["graphs"]
+    assert {"rgb_encoder", "depth_encoder", "visual_fusion", "branch_rot", "branch_trans"} <= set(graphs)
+    assert small["soak"]["steps"] == 40 and small["soak"]["peak_rss_mb"] >= small["soak"]["steady_rss_mb"]
+    q8 = json.loads((Path(small["model_dir"]) / "int8" / "manifest.json").read_text())
+    assert q8["precision"] == "int8" and any(g["precision"] == "int8" for g in q8["graphs"])
+    assert doc["peak_gemm"]["peak_gflops"] > 0 and doc["import"]["dbvio_runtime"]["torch_loaded"] is False
+    md = (out / "bench.md").read_text()
+    assert "| small |" in md and "torch bf16" in md
