@@ -28,6 +28,7 @@ from dbvio_runtime.errors import InputError
 from dbvio_runtime.geometry import se3_from_rt, so3_exp
 
 from ..sequence import Sequence
+from .depth_degrade import DepthDegradation, degrade_depth, sequence_depth_scale
 from .imu_synth import ImuNoise, synthesize_imu
 from .render import render_frame
 from .scene import Scene, room_scene, street_scene
@@ -134,8 +135,13 @@ def make_sequence(
     start_s: float | None = None,
     data_dir: str | Path | None = None,
     name: str | None = None,
+    depth_degradation: DepthDegradation | None = None,
 ) -> SyntheticSequence:
-    """One synthetic run (see the module docstring for the presets); frames render lazily."""
+    """One synthetic run (see the module docstring for the presets); frames render lazily.
+
+    ``depth_degradation`` (default none: exact metric depth) degrades every depth map from
+    ``seed`` and the frame index (:mod:`.depth_degrade`); ``seq.depth_scale`` is its factor.
+    """
     if preset not in RIGS:
         raise InputError(f"unknown preset {preset!r}; choose one of {PRESETS}")
     if seconds <= 0 or height < 8 or width < 8:
@@ -161,7 +167,10 @@ def make_sequence(
 
     def render(i: int) -> tuple[NDArray, NDArray]:
         if i not in cache:
-            cache[i] = render_frame(scene, T_wc[i], K, height, width, float(gains[i]))
+            rgb, depth = render_frame(scene, T_wc[i], K, height, width, float(gains[i]))
+            if depth_degradation is not None:
+                depth = degrade_depth(depth, depth_degradation, seed, i)
+            cache[i] = (rgb, depth)
         return cache[i]
 
     seq = SyntheticSequence(
@@ -180,4 +189,5 @@ def make_sequence(
     seq.trajectory, seq.scene = traj, scene
     seq.gyro_bias_rad_s, seq.acc_bias_m_s2 = imu.gyro_bias_rad_s, imu.acc_bias_m_s2
     seq.frame_rate_hz, seq.imu_rate_hz, seq.preset, seq.replay_start_s = fps, fps * kpf, preset, replay_start
+    seq.depth_scale = 1.0 if depth_degradation is None else sequence_depth_scale(depth_degradation, seed)
     return seq
