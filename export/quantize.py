@@ -3,8 +3,9 @@
 ``export_int8(fp32_dir, doc, calibration)`` writes ``fp32_dir/int8/``, a complete model
 folder (own ``manifest.json``, ``precision: "int8"``) that ``Odometer.from_dir`` loads as is:
 
-* ``rgb_encoder``, ``depth_encoder``, ``visual_fusion`` -- the convolutions that carry ~all
-  of the FLOPs -- are quantised with ``onnxruntime.quantization.quantize_static``: QDQ
+* the convolutions of ``rgb_encoder``, ``depth_encoder``, ``visual_fusion`` -- ~all of
+  the FLOPs -- are quantised (the fusion's final linear projection stays fp32: quantising
+  f_v itself to 8 bits costs ~15 % relative error for no speed) with ``onnxruntime.quantization.quantize_static``: QDQ
   format, per-channel symmetric int8 weights, uint8 activations, MinMax calibration over
   the calibration frames (the fusion is calibrated on the fp32 encoders' outputs);
 * the inertial encoders and the LSTM branches are tiny, and the recurrent state would
@@ -130,7 +131,7 @@ def export_int8(fp32_dir: str | Path, doc: dict[str, Any], calibration: Iterable
                 pre = Path(tmp) / f"{g.name}_pre.onnx"
                 quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
                 quantize_static(str(pre), str(dst), _Reader(feeds[g.name]), quant_format=QuantFormat.QDQ,
-                                per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                                per_channel=True, op_types_to_quantize=["Conv"], activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
                                 calibrate_method=CalibrationMethod.MinMax)
                 entry = _graph_entry(g.name, dst, out, old.get("exporter", ""), precision="int8")
                 entry["quantisation"] = {"method": "onnxruntime quantize_static", "format": "QDQ",

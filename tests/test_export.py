@@ -1,0 +1,191 @@
+"""Export: every graph vs its torch module, onnx.checker, manifest content, variants, int8, TorchScript, CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+onnx = pytest.importorskip("onnx")
+
+from dbvio_runtime import Manifest, Odometer  # noqa: E402
+from dbvio_runtime.manifest import sha256_file  # noqa: E402
+from dbvio_runtime.sessions import GraphSession  # noqa: E402
+from export.graphs import build_pieces  # noqa: E402
+from runtime_streams import R_BC, TINY_CONFIG, exported_tiny, make_stream, run_odometer, tiny_model  # noqa: E402
+from runtime_streams import torch_reference_poses  # noqa: E402
+
+R0 = np.eye(3)
+
+
+@pytest.fixture(scope="session")
+def full(tmp_path_factory):
+    return exported_tiny(tmp_path_factory.mktemp("models"))
+
+
+def _random_inputs(piece, batch, seed):
+    g = torch.Generator().manual_seed(seed)
+    out = []
+    for x, ax in zip(piece.example_inputs, piece.batch_axes):
+        shape = list(x.shape)
+        shape[ax] = batch
+        out.append(torch.randn(*shape, generator=g) * (x.std() + 0.1) + x.mean())
+    return out
+
+
+def test_every_graph_matches_its_torch_module(full):
+    model, root = full
+    m = Manifest.load(root)
+    pieces = build_pieces(model)
+    assert [p.name for p in pieces] == [g.name for g in m.graphs] == [
+        "rgb_encoder", "depth_encoder", "visual_fusion", "inertial_raw", "inertial_age", "branch_rot", "branch_trans"]
+    worst = {}
+    for p in pieces:
+        spec = m.graph(p.name)
+        sess = GraphSession(spec, m.read_verified(spec), threads=1)  # ORT_ENABLE_ALL
+        for batch, seed in ((1, 1), (5, 2)):
+            ins = _random_inputs(p, batch, seed)
+            with torch.no_grad():
+                ref = p.module(*ins)
+            ref = ref if isinstance(ref, tuple) else (ref,)
+            got = sess.run({n: t.numpy() for n, t in zip(p.input_names, ins)})
+            for name, r in zip(p.output_names, ref):
+                assert got[name].shape == tuple(r.shape)
+                err = float(np.abs(got[name] - r.numpy()).max())
+                worst[p.name] = max(worst.get(p.name, 0.0), err)
+                assert err <= 1e-4, (p.name, name, err)
+                assert float(r.std()) > 0  # not a constant graph
+    print("max abs per graph:", worst)
+
+
+def test_graphs_pass_checker_and_manifest_describes_them(full):
+    import onnxruntime as ort
+
+    model, root = full
+    doc = json.loads((root / "manifest.json").read_text())
+    m = Manifest.load(root)
+    for g in m.graphs:
+        path = root / g.file
+        onnx.checker.check_model(onnx.load(str(path)), full_check=True)
+        assert sha256_file(path) == g.sha256
+        assert g.opset >= 17 and g.exporter in ("dynamo", "torchscript") and g.precision == "fp32"
+        so = ort.SessionOptions()
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    assert m.switches == {"use_db": True, "use_dgf": True, "use_age": True}
+    assert m.model_config == model.cfg.to_dict()
+    assert (m.input_height, m.input_width) == (TINY_CONFIG["height"], TINY_CONFIG["width"])
+    assert m.imu_samples == TINY_CONFIG["imu_samples"] and m.imu_rate_hint_hz == 200.0
+    np.testing.assert_allclose(m.R_bc, R_BC)
+    assert [s.input for s in m.states] == ["h_rot", "c_rot", "h_trans", "c_trans"]
+    assert all(s.shape == (2, "batch", 32) for s in m.states)
+    assert m.pose_outputs == ("rotvec", "trans")
+    assert doc["meta"]["dataset"] == "random-init (tests)" and doc["preprocessing"]["color_order"] == "RGB"
+    assert doc["preprocessing"]["depth_source"] == "required"
+    rgb_in = m.graph("rgb_encoder").inputs[0]
+    assert rgb_in.name == "rgb_pair" and rgb_in.shape == ("batch", 6, 32, 64) and rgb_in.dtype == "float32"
+
+
+def test_single_branch_model_without_depth_or_age_via_fallback_exporter(tmp_path_factory):
+    model, root = exported_tiny(tmp_path_factory.mktemp("models_b"), name="single_rgb_only", exporter="torchscript",
+                                use_db=False, use_dgf=False, use_age=False)
+    m = Manifest.load(root)
+    assert [g.name for g in m.graphs] == ["rgb_encoder", "visual_fusion", "inertial_raw", "branch_single"]
+    assert {g.exporter for g in m.graphs} == {"torchscript"}
+    assert m.pose_outputs == ("pose",) and not m.depth_required
+    stream = make_stream(31, seed=4)
+    odo = Odometer.from_dir(root, threads=1)
+    res = run_odometer(odo, stream, R0, with_depth=False)
+    ref = torch_reference_poses(model, stream, R0, R_BC)
+    got = np.array([np.concatenate([r.rotvec, r.trans]) for r in res[1:]])
+    assert np.abs(got - ref).max() <= 1e-4
+
+
+def test_int8_variant_is_close_to_fp32(full, tmp_path):
+    import shutil
+
+    import onnxruntime as ort
+
+    from export.quantize import export_int8, synthetic_calibration
+
+    _, root = full
+    fp32 = tmp_path / "m"
+    shutil.copytree(root, fp32)
+    doc = json.loads((fp32 / "manifest.json").read_text())
+    out = export_int8(fp32, doc)
+    m8 = Manifest.load(out)
+    assert m8.precision == "int8"
+    prec = {g.name: g.precision for g in m8.graphs}
+    assert prec["rgb_encoder"] == prec["depth_encoder"] == prec["visual_fusion"] == "int8"
+    assert prec["branch_rot"] == prec["inertial_raw"] == "fp32"
+    ops = {n.op_type for n in onnx.load(str(out / m8.graph("rgb_encoder").file)).graph.node}
+    assert "QuantizeLinear" in ops and "DequantizeLinear" in ops
+
+    def run(folder, m, names):
+        s = {n: ort.InferenceSession(str(folder / m.graph(n).file), providers=["CPUExecutionProvider"])
+             for n in names}
+        feats, fv = [], []
+        for rgb, dep in synthetic_calibration(32, 64, n=8, seed=99):  # held out: not the calibration set
+            a = s["rgb_encoder"].run(None, {"rgb_pair": rgb[None]})[0]
+            b = s["depth_encoder"].run(None, {"depth_pair": dep[None]})[0]
+            feats.append(a)
+            fv.append(s["visual_fusion"].run(None, {"rgb_features": a, "depth_features": b})[0])
+        return np.concatenate(feats), np.concatenate(fv)
+
+    names = ["rgb_encoder", "depth_encoder", "visual_fusion"]
+    f32, v32 = run(fp32, Manifest.load(fp32), names)
+    f8, v8 = run(out, m8, names)
+    # Loose bound, derived: one 8-bit conv layer (per-channel int8 weights, per-tensor uint8
+    # MinMax activations) costs eps ~ 2-5 % relative error on this tiny random model; errors of
+    # L layers add roughly in quadrature, sqrt(L) * eps, so the encoder (L = 9) lands near
+    # 7-15 % and f_v (L = 11) near 10-17 %: 20 % (SNR >= 14 dB) is the bound, measured ~7 % / ~15 %.
+    # f_v is compared after removing its input-independent mean (the bias part), so the
+    # bound is on what depends on the frames; the correlation says the signal survives.
+    rel = lambda a, b: np.linalg.norm(a - b) / np.linalg.norm(a)  # noqa: E731
+    assert rel(f32, f8) <= 0.20
+    m = v32.mean(0)
+    assert rel(v32 - m, v8 - m) <= 0.20
+    assert np.corrcoef((v32 - m).ravel(), (v8 - m).ravel())[0, 1] >= 0.97
+    # and the int8 folder runs in the odometer
+    res = run_odometer(Odometer.from_dir(out, threads=1), make_stream(6, seed=8), R0)
+    assert all(np.all(np.isfinite(r.pose)) for r in res)
+
+
+def test_torchscript_export_matches(full, tmp_path):
+    from export.to_onnx import export_torchscript
+
+    model, _ = full
+    pieces = build_pieces(model)
+    entries = export_torchscript(pieces, tmp_path)
+    assert [e["name"] for e in entries] == [p.name for p in pieces]
+    for p, e in zip(pieces, entries):
+        ts = torch.jit.load(str(tmp_path / e["file"]))
+        ins = _random_inputs(p, 3, 7)
+        with torch.no_grad():
+            ref, got = p.module(*ins), ts(*ins)
+        ref = ref if isinstance(ref, tuple) else (ref,)
+        got = got if isinstance(got, tuple) else (got,)
+        for r, o in zip(ref, got):
+            assert float((r - o).abs().max()) <= 1e-5
+
+
+def test_cli_exports_a_checkpoint(tmp_path):
+    from export.to_onnx import main
+
+    model = tiny_model(seed=3, use_dgf=False, use_age=True)
+    ckpt = tmp_path / "ckpt.pt"
+    torch.save({"format_version": 1, "model": model.state_dict(), "model_config": model.cfg.to_dict(),
+                "meta": {"dataset": "unit", "commit": "abc", "metrics": {"t_rel_pct": 1.5}}}, ckpt)
+    out = tmp_path / "out"
+    assert main(["--checkpoint", str(ckpt), "--out", str(out), "--exporter", "torchscript"]) == 0
+    m = Manifest.load(out)
+    assert m.meta["dataset"] == "unit" and m.meta["metrics"] == {"t_rel_pct": 1.5}
+    assert [g.name for g in m.graphs] == ["rgb_encoder", "visual_fusion", "inertial_raw", "inertial_age",
+                                          "branch_rot", "branch_trans"]
+    stream = make_stream(11, seed=9)
+    got = np.array([np.concatenate([r.rotvec, r.trans])
+                    for r in run_odometer(Odometer.from_dir(out, threads=1), stream, R0, with_depth=False)[1:]])
+    ref = torch_reference_poses(model, stream, R0, np.eye(3))
+    assert np.abs(got - ref).max() <= 1e-4
