@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from dbvio_runtime.errors import DataFormatError
+from dbvio_runtime.errors import DataFormatError, InputError
 from dbvio_runtime.geometry import se3_from_rt, se3_inverse, se3_relative, se3_to_rotvec_trans, so3_exp
 from dbvio_train.data.kitti import ODOMETRY_TO_RAW, load_kitti, parse_kitti_timestamp
 
@@ -182,12 +182,28 @@ def test_sync_drive_accepted_with_warning_and_assumed_clock(tmp_path, kitti00):
     paths = write_fixture(tmp_path, *kitti00)
     d = paths["drive"]
     (d / "image_02" / "timestamps.txt").unlink()
+    # the synced stream: one OXTS record a frame (~10.4 Hz), from one frame before the first
+    t_rec = np.arange(-0.1036, kitti00[1][-1] + 0.15, 0.1036)
+    for f in (d / "oxts" / "data").iterdir():
+        f.unlink()
+    for i, t in enumerate(t_rec):
+        (d / "oxts" / "data" / f"{i:010d}.txt").write_text(_oxts_line(t))
+    (d / "oxts" / "timestamps.txt").write_text("".join(_stamp(T0_NS + int(round(t * 1e9))) + "\n" for t in t_rec))
     d.rename(d.parent / d.name.replace("_extract", "_sync"))
     seq, msgs = _load(paths)
-    assert seq.imu_report.source == "sync" and seq.imu_report.clock == "assumed"
+    rep = seq.imu_report
+    assert rep.source == "sync" and rep.clock == "assumed" and rep.clean  # the 10 Hz spacing is no gap
     assert any("10 Hz" in m for m in msgs) and any("assuming" in m for m in msgs)
-    # start = 0: frame 0 assumed at the first OXTS record (0.35 s before the true one)
+    # start = 0: frame 0 assumed at the first OXTS record (one frame before the true one)
     np.testing.assert_allclose(seq.imu[0, 0], 0.0, atol=1e-9)
+    np.testing.assert_allclose(seq.imu[:, 1:4], gyro_true(seq.imu[:, 0] - 0.1036), atol=1e-6)
+
+
+def test_bad_arguments(tmp_path):
+    with pytest.raises(InputError):
+        load_kitti(tmp_path, "00", raw_root=tmp_path, imu_rate_hz=0.0)
+    with pytest.raises(DataFormatError, match="no raw drive"):
+        load_kitti(tmp_path, "11", raw_root=tmp_path)  # test sequences: no GT, no raw drive
 
 
 def test_seq03_rejected(tmp_path):

@@ -28,7 +28,8 @@ Choices (each one a known trap of learned-VIO code):
 * **IMU validation** (reported in ``seq.imu_report`` and by ``warnings.warn``; records are
   placed by their timestamps, never by row count): unsorted records are sorted (warning),
   duplicate stamps keep the first record (warning), a timestamp line without its data file
-  is a dropped record (warning), gaps > :data:`REPORT_GAP_S` are reported and bridged
+  is a dropped record (warning), gaps > :data:`REPORT_GAP_S` (or 1.5 record intervals, for the
+  10 Hz sync stream) are reported and bridged
   linearly, a gap > :data:`MAX_BRIDGE_GAP_S` inside the frame span or a stream that does not
   cover the first/last frame is a :class:`DataFormatError`.  The validated stream is
   resampled with ``np.interp`` onto a uniform ``imu_rate_hz`` grid (the last sample is put
@@ -54,7 +55,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from dbvio_runtime.errors import DataFormatError
+from dbvio_runtime.errors import DataFormatError, InputError
 from dbvio_runtime.geometry import se3_from_rt, se3_inverse
 
 from .euroc import _imread_rgb
@@ -312,7 +313,7 @@ def load_kitti(
         raise DataFormatError(f"KITTI odometry sequence {sid!r} has no raw drive (ground truth and IMU exist for "
                               f"{', '.join(sorted(set(ODOMETRY_TO_RAW) - SEQUENCES_WITHOUT_IMU))})", seq_dir)
     if imu_rate_hz <= 0:
-        raise DataFormatError(f"imu_rate_hz must be > 0, got {imu_rate_hz}")
+        raise InputError(f"imu_rate_hz must be > 0, got {imu_rate_hz}")
     date, drive, start, end = ODOMETRY_TO_RAW[sid]
     require_dir(seq_dir, f"sequence folder for {sid}")
     img_dir = require_dir(seq_dir / "image_2", "image_2 folder (left colour camera)")
@@ -353,13 +354,15 @@ def load_kitti(
         raise DataFormatError(f"the IMU does not cover the frames: OXTS spans [{t_imu[0]:.3f}, {t_imu[-1]:.3f}] s, "
                               f"frames [{times[0]:.3f}, {times[-1]:.3f}] s (times.txt clock)", ts_path)
     dt = np.diff(t_imu)
-    for j in np.flatnonzero(dt > REPORT_GAP_S):
+    # the 10 Hz synced stream's ~0.104 s record spacing is its rate, not a gap
+    report_gap_s = max(REPORT_GAP_S, 1.5 * float(np.median(dt)))
+    for j in np.flatnonzero(dt > report_gap_s):
         report.gaps.append((float(t_imu[j]), float(dt[j])))
         if dt[j] > MAX_BRIDGE_GAP_S and t_imu[j + 1] > times[0] and t_imu[j] < times[-1]:
             raise DataFormatError(f"IMU gap of {dt[j]:.3f} s at t={t_imu[j]:.3f} s does not cover the frame "
                                   f"interval (> {MAX_BRIDGE_GAP_S} s is not interpolated)", ts_path)
     if report.gaps:
-        warnings.warn(f"{ts_path}: {len(report.gaps)} OXTS gaps > {REPORT_GAP_S} s (longest "
+        warnings.warn(f"{ts_path}: {len(report.gaps)} OXTS gaps > {report_gap_s:.3f} s (longest "
                       f"{max(g[1] for g in report.gaps):.3f} s), bridged by linear interpolation", stacklevel=2)
     t_lo = max(t_imu[0], times[0] - IMU_MARGIN_S)
     t_hi = min(t_imu[-1], times[-1] + IMU_MARGIN_S)
