@@ -76,3 +76,29 @@ def test_quick_benchmark_run_writes_report(tmp_path):
     assert doc["peak_gemm"]["peak_gflops"] > 0 and doc["import"]["dbvio_runtime"]["torch_loaded"] is False
     md = (out / "bench.md").read_text()
     assert "| small |" in md and "torch bf16" in md
+
+
+@pytest.mark.slow
+def test_int8_accuracy_compares_both_models_on_a_euroc_sequence(tmp_path):
+    import torch
+
+    from benchmarks.int8_accuracy import compare, run_sequence
+    from dbvio_train.data.euroc import load_euroc
+    from dbvio_train.data.synthetic.world import make_sequence
+    from dbvio_train.data.synthetic.writer import write_euroc
+    from dbvio_train.model import DBVIO
+    from dbvio_train.model.config import ModelConfig
+    from export.to_onnx import export_model
+
+    torch.manual_seed(0)
+    root = export_model(DBVIO(ModelConfig.small()).eval(), tmp_path / "m", int8=True, exporter="torchscript")
+    seq_dir = write_euroc(make_sequence("mav", seconds=2.0, height=64, width=128, seed=5), tmp_path / "seq")
+    res = compare(root, root / "int8", seq_dir, threads=1)
+    for tag in ("fp32", "int8"):
+        assert np.isfinite(res[tag]["ate_rmse_m"]) and res[tag]["ate_rmse_m"] >= 0
+    f, q = res["fp32"]["ate_rmse_m"], res["int8"]["ate_rmse_m"]
+    assert res["ate_increase"] == pytest.approx((q - f) / f)
+    seq = load_euroc(seq_dir)
+    est = run_sequence(root, seq, threads=1)
+    assert est.shape == (len(seq.times_s), 4, 4)
+    np.testing.assert_allclose(est[0], seq.T_world_cam[0], atol=1e-9)  # anchored at the first GT pose
