@@ -251,7 +251,7 @@ def read_oxts(drive_dir: Path, report: KittiImuReport) -> tuple[NDArray[np.int64
     return t, v
 
 
-def _raw_time_of_frame(drive_dir: Path, source: str, start: int, times: NDArray, oxts_t0_ns: int,
+def _raw_time_of_frame(drive_dir: Path, start: int, times: NDArray, oxts_t0_ns: int,
                        n: int) -> tuple[int, str]:
     """Raw clock (ns) of the first odometry frame, and how it was found."""
     date_dir = drive_dir.parent
@@ -346,7 +346,7 @@ def load_kitti(
     T_bc = kitti_T_body_cam(drive_dir.parent)
     report = KittiImuReport(drive_dir=drive_dir, source=source, clock="")
     oxts_ns, oxts_vals = read_oxts(drive_dir, report)
-    t0_ns, report.clock = _raw_time_of_frame(drive_dir, source, start, times, int(oxts_ns[0]), n)
+    t0_ns, report.clock = _raw_time_of_frame(drive_dir, start, times, int(oxts_ns[0]), n)
     origin_ns = t0_ns - int(round(times[0] * 1e9))  # raw clock of times.txt's zero
     t_imu = (oxts_ns - origin_ns) * 1e-9
     ts_path = drive_dir / "oxts" / "timestamps.txt"
