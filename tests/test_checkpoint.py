@@ -117,7 +117,6 @@ def _tiny_cfg() -> TrainConfig:
 
 
 def test_sigkill_during_checkpoint_write_keeps_the_previous_one_and_resume_continues(tmp_path):
-    torch.set_num_threads(1)
     cfg = _tiny_cfg()
     cfg_path = tmp_path / "cfg.json"
     cfg_path.write_text(json.dumps(cfg.to_dict()))
@@ -145,9 +144,15 @@ def test_sigkill_during_checkpoint_write_keeps_the_previous_one_and_resume_conti
     last = load_checkpoint_dict(ckpt_dir / "last.pt")  # ... and the previous checkpoint is intact
     assert last["step"] == 2
 
-    resumed = train(cfg, out, progress=False, resume=True)
+    # same thread count as the killed run: Adam's first steps amplify float-summation differences
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        resumed = train(cfg, out, progress=False, resume=True)
+        reference = train(cfg, tmp_path / "reference", progress=False)
+    finally:
+        torch.set_num_threads(threads)
     assert resumed.finished and not list(ckpt_dir.glob("*.tmp"))
-    reference = train(cfg, tmp_path / "reference", progress=False)
     assert [r["step"] for r in resumed.history] == [1, 2, 3, 4]
     np.testing.assert_allclose([r["loss"] for r in resumed.history], [r["loss"] for r in reference.history],
                                rtol=1e-6)

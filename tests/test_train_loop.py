@@ -49,7 +49,6 @@ def sequences(cfg):
 
 @pytest.fixture(scope="module")
 def straight(cfg, sequences, tmp_path_factory):
-    torch.set_num_threads(1)
     out = tmp_path_factory.mktemp("straight")
     return out, train(cfg, out, sequences, progress=False)
 

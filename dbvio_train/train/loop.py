@@ -9,6 +9,9 @@ three things, each of which the checkpoint captures or makes a pure function of 
 * augmentation randomness -- re-seeded per item from (seed, stage, epoch, index) by
   :class:`SeededItems`, so it does not depend on worker count, worker RNG or resume.
 
+"Equal" means to float round-off on the same machine, torch build and thread count (a
+different intra-op thread count changes summation order, and Adam's first steps amplify it).
+
 Position bookkeeping: a checkpoint stores the *next* thing to do -- ``stage`` index,
 ``epoch`` and ``batch`` within it -- plus the global ``step`` count.
 """
