@@ -25,6 +25,10 @@ from .timing import Timing, summarize, time_fn
 from .workload import SyntheticStream
 
 
+#: the graphs that carry ~all FLOPs (conv encoders, fusion); the rest are tiny
+BIG_GRAPHS = ("rgb_encoder", "depth_encoder", "visual_fusion")
+
+
 class TimedSession:
     """A GraphSession that records the wall time of every ``run``."""
 
@@ -55,10 +59,16 @@ class TimedOdometer:
     step_times_s: list[float] = field(default_factory=list)
 
     @classmethod
-    def load(cls, model_dir: str | Path, threads: int | None = 2, seed: int = 0) -> "TimedOdometer":
+    def load(cls, model_dir: str | Path, threads: int | None = 2, seed: int = 0,
+             small_graph_threads: int | None = None) -> "TimedOdometer":
+        """``small_graph_threads`` (default ``threads``): intra-op threads of every graph but the
+        conv encoders and fusion -- a session policy under test (tiny graphs gain nothing from
+        a second thread, and lose a lot when the cores are shared)."""
         t0 = time.perf_counter()
         manifest = Manifest.load(model_dir, verify=False)
-        sessions = {g.name: TimedSession(GraphSession(g, manifest.read_verified(g), threads=threads))
+        small = threads if small_graph_threads is None else small_graph_threads
+        sessions = {g.name: TimedSession(GraphSession(g, manifest.read_verified(g),
+                                                      threads=threads if g.name in BIG_GRAPHS else small))
                     for g in manifest.graphs}
         odo = Odometer(manifest, sessions, OdometerOptions(threads=threads, keep_trajectory=False))
         load_s = time.perf_counter() - t0

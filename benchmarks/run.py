@@ -95,11 +95,12 @@ def bench_config(name: str, args: argparse.Namespace, peak_gflops: float) -> dic
     prof = profile_step(model.cfg, name)
     fp = TimedOdometer.load(model_dir, threads=args.threads)
     q8 = TimedOdometer.load(model_dir / "int8", threads=args.threads)
-    start = {"ort_fp32": fp.start(), "ort_int8": q8.start()}
+    q8s = TimedOdometer.load(model_dir / "int8", threads=args.threads, small_graph_threads=1)
+    start = {"ort_fp32": fp.start(), "ort_int8": q8.start(), "ort_int8_small1": q8s.start()}
     fns = {"torch_eager": step_fn(model), "torch_bf16": step_fn(model, bf16=True), "ort_fp32": fp.step,
-           "ort_int8": q8.step}
+           "ort_int8": q8.step, "ort_int8_small1": q8s.step}
     timings = interleaved(fns, args.repeats, block=args.block)
-    bd = {"ort_fp32": fp.breakdown(), "ort_int8": q8.breakdown()}
+    bd = {"ort_fp32": fp.breakdown(), "ort_int8": q8.breakdown(), "ort_int8_small1": q8s.breakdown()}
     pre = {k: v.to_dict() for k, v in time_preprocessing(model_dir, repeats=args.repeats).items()}
 
     flops = prof.flops_step
@@ -116,8 +117,8 @@ def bench_config(name: str, args: argparse.Namespace, peak_gflops: float) -> dic
     enc_flops = sum(prof.flops[g] for g in enc)
     enc_ms = sum(bd["ort_fp32"]["graphs"][g]["median_ms"] for g in enc)
     soak_steps = args.soak_steps if args.soak_steps is not None else (200 if args.quick else
-                                                                       (10_000 if name == "small" else 300))
-    soak = _soak(model_dir, soak_steps, args.threads)
+                                                                       (10_000 if name == "small" else 100))
+    soak = _soak(model_dir, soak_steps, args.soak_threads)
     soak.pop("samples", None) if not args.keep_samples else None
     res: dict[str, Any] = {
         "config": name, "input_hw": [model.cfg.height, model.cfg.width], "width_mult": model.cfg.width_mult,
@@ -137,6 +138,7 @@ def bench_config(name: str, args: argparse.Namespace, peak_gflops: float) -> dic
             "encoders_fraction_of_peak": round(enc_flops / (enc_ms * 1e-3) / 1e9 / peak_gflops, 3) if enc_ms else None,
         },
         "int8_hz": round(1e3 / med["ort_int8"], 2),
+        "ort_int8_small1_ms": round(med["ort_int8_small1"], 3),
         "timings": {k: t.to_dict() for k, t in timings.items()},
         "breakdown": bd, "preprocessing_direct": pre, "graph_efficiency": graph_eff,
         "warmup": {**start, "torch_eager_first_ms": timings["torch_eager"].first_ms,
@@ -169,7 +171,8 @@ def render_markdown(doc: dict[str, Any]) -> str:
                f"{imp['dbvio_runtime']['torch_loaded']}, onnxruntime loaded: {imp['dbvio_runtime']['onnxruntime_loaded']}); "
                f"`import dbvio_runtime.odometer` + sessions {imp['dbvio_runtime.sessions']['import_ms']:.1f} ms\n")
     head = ["config", "GFLOP/step", "torch eager", "torch bf16", "ORT fp32", "ORT int8", "floor", "glue",
-            "eager/ORT fp32", "int8/bf16", "int8 Hz", "enc. % peak", "peak RSS", "RSS drift"]
+            "eager/ORT fp32", "int8/bf16", "int8 Hz", "enc. % peak", "peak RSS", "RSS drift",
+            "ORT int8, small graphs 1 thread"]
     rows = []
     for c in doc["configs"].values():
         r = c["ratios"]
@@ -178,7 +181,8 @@ def render_markdown(doc: dict[str, Any]) -> str:
                      f"{c['glue_ms']:.2f} ({100 * c['glue_fraction']:.1f} %)", f"{r['eager_over_ort_fp32']:.2f}x",
                      f"{r['int8_over_bf16']:.2f}", f"{c['int8_hz']:.1f}",
                      "-" if r["encoders_fraction_of_peak"] is None else f"{100 * r['encoders_fraction_of_peak']:.0f} %",
-                     f"{c['rss_mb']:.0f} MB", f"{c['rss_drift_mb']:.2f} MB / {c['soak']['steps']}"])
+                     f"{c['rss_mb']:.0f} MB", f"{c['rss_drift_mb']:.2f} MB / {c['soak']['steps']}",
+                     f"{c['ort_int8_small1_ms']:.1f}"])
     out.append("## Full step (ms, medians; ORT = `Odometer.step` incl. pre-processing)\n")
     out.append(_md_table(rows, head) + "\n")
     for c in doc["configs"].values():
@@ -224,7 +228,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2, help="torch and onnxruntime intra-op threads")
     ap.add_argument("--repeats", type=int, default=None, help="timed steps per variant")
     ap.add_argument("--block", type=int, default=3, help="interleaving block size")
-    ap.add_argument("--soak-steps", type=int, default=None, help="default: 10000 small, 300 paper, 200 quick")
+    ap.add_argument("--soak-steps", type=int, default=None, help="default: 10000 small, 100 paper, 200 quick")
+    ap.add_argument("--soak-threads", type=int, default=1,
+                    help="intra-op threads of the memory soak (memory, not latency: 1 keeps it short on shared cores)")
     ap.add_argument("--no-training", action="store_true", help="skip the training-throughput section")
     ap.add_argument("--keep-samples", action="store_true", help="keep the soak's RSS samples in bench.json")
     args = ap.parse_args(argv)
