@@ -113,7 +113,7 @@ def test_io_disagreeing_with_the_graph_is_refused(folder, mutate, pattern):
     (lambda d: d["preprocessing"].update(input_size_hw=[32]), "input_size_hw"),
     (lambda d: d["imu"].update(samples_per_pair=1), "samples_per_pair"),
     (lambda d: d.update(T_body_cam=[[1, 0], [0, 1]]), "T_body_cam"),
-    (lambda d: d.update(T_body_cam=(2 * np.eye(4)).tolist()), "orthonormal"),
+    (lambda d: d.update(T_body_cam=np.diag([2.0, 1.0, 1.0, 1.0]).tolist()), "orthonormal"),
     (lambda d: d.update(pose_outputs=["rotvec"]), "expected 6"),
     (lambda d: d["states"].pop(), "not produced"),
     (lambda d: d["graphs"].reverse(), "not produced"),
