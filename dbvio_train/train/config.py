@@ -36,6 +36,7 @@ class DataConfig:
 
     kind: str = "synthetic"
     root: str | None = None
+    raw_root: str | None = None  # KITTI raw drives (OXTS IMU); None = the loader's default
     train_sequences: tuple[str, ...] = ()
     test_sequences: tuple[str, ...] = ()
     stride: int = 1

@@ -38,7 +38,7 @@ def build_sequences(data: DataConfig, split: str) -> list:
     if data.kind == "kitti":
         from dbvio_train.data.kitti import load_kitti
 
-        return [load_kitti(root, name) for name in names]
+        return [load_kitti(root, name, raw_root=data.raw_root) for name in names]
     from dbvio_train.data.euroc import load_euroc
 
     return [load_euroc(root / name) for name in names]
