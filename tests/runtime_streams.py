@@ -151,3 +151,44 @@ def exported_tiny(tmp_root, name: str = "full", exporter: str = "auto", **overri
                                  "T_body_cam": T_bc, "imu_rate_hz": 200.0})
         _EXPORTS[name] = (model, out)
     return _EXPORTS[name]
+
+
+def ns_rounded(stream: Stream) -> Stream:
+    """The stream with every time rounded to whole nanoseconds (what EuRoC files store)."""
+    imu = stream.imu.copy()
+    imu[:, 0] = np.round(imu[:, 0] * 1e9) * 1e-9
+    ft = np.round(stream.frame_times_s * 1e9) * 1e-9
+    blocks, start = [], 0
+    for t in ft:
+        end = int(np.searchsorted(imu[:, 0], t, side="left")) + 1
+        blocks.append(imu[start:end].copy())
+        start = end
+    return Stream(stream.frames, stream.depths, ft, imu, blocks)
+
+
+def write_euroc(stream: Stream, seq_dir, with_depth: bool = True) -> None:
+    """Write the stream in EuRoC layout (PNG frames, ns CSVs, depth0 as .npy metres)."""
+    import cv2
+    from pathlib import Path
+
+    mav = Path(seq_dir) / "mav0"
+    (mav / "cam0" / "data").mkdir(parents=True)
+    (mav / "imu0").mkdir(parents=True)
+    rows = []
+    for f, t in zip(stream.frames, stream.frame_times_s):
+        ns = int(round(t * 1e9))
+        cv2.imwrite(str(mav / "cam0" / "data" / f"{ns}.png"), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+        rows.append(f"{ns},{ns}.png")
+    (mav / "cam0" / "data.csv").write_text("#timestamp [ns],filename\n" + "\n".join(rows) + "\n")
+    lines = [f"{int(round(r[0] * 1e9))}," + ",".join(repr(float(v)) for v in r[1:]) for r in stream.imu]
+    (mav / "imu0" / "data.csv").write_text(
+        "#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y,w_RS_S_z,a_RS_S_x [m s^-2],a_RS_S_y,a_RS_S_z\n"
+        + "\n".join(lines) + "\n")
+    if with_depth:
+        (mav / "depth0" / "data").mkdir(parents=True)
+        drows = []
+        for d, t in zip(stream.depths, stream.frame_times_s):
+            ns = int(round(t * 1e9))
+            np.save(mav / "depth0" / "data" / f"{ns}.npy", d)
+            drows.append(f"{ns},{ns}.npy")
+        (mav / "depth0" / "data.csv").write_text("#timestamp [ns],filename\n" + "\n".join(drows) + "\n")
