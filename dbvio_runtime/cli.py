@@ -4,6 +4,11 @@ Runs an exported model folder over a EuRoC-layout sequence (:mod:`dbvio_runtime.
 frame by frame through :class:`~dbvio_runtime.odometer.Odometer` and writes the trajectory
 (TUM: ``t x y z qx qy qz qw``; KITTI: 12 numbers a row plus ``OUT.times.txt``).
 
+Initial attitude (AGE): as the training side's ``Sequence.initial_attitude`` for a stream
+without gravity-aligned ground truth -- gravity alignment of the IMU samples in
+``[t0 - 1 ms, t0 + --gravity-window-s]`` composed with the manifest's ``R_bc`` (a whole
+sequence is at hand here, unlike in live streaming, where the odometer uses the first block).
+
 Policy for a frame the odometer rejects (IMU gap, time jump): it is skipped with a warning
 and its IMU block is handed on with the next frame; frames before the IMU stream starts
 are skipped.  A progress bar is shown on stderr (tqdm if installed, else a counter).
@@ -19,6 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from .errors import DbvioRuntimeError
+
+#: the training side's window for gravity alignment (dbvio_train.data.sequence.GRAVITY_ALIGN_WINDOW_S)
+GRAVITY_ALIGN_WINDOW_S = 0.5
 
 
 def _progress(total: int, disable: bool):
@@ -44,9 +52,11 @@ def _progress(total: int, disable: bool):
 
 
 def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None = None, quiet: bool = False,
-                 depth_model: str | Path | None = None, depth_preset: str = "depth_anything_v2"):
+                 depth_model: str | Path | None = None, depth_preset: str = "depth_anything_v2",
+                 gravity_window_s: float = GRAVITY_ALIGN_WINDOW_S):
     """Run the model over the sequence; returns the odometer (its ``trajectory`` holds the result)."""
     from .euroc_reader import EurocSequence
+    from .imu import gravity_alignment
     from .odometer import Odometer
 
     depth_source = None
@@ -70,8 +80,17 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
         if t_s < t_imu0:
             pending = block
             continue
+        R0 = None
+        if not odo.initialised:
+            sel = (seq.imu[:, 0] >= t_s - 1e-3) & (seq.imu[:, 0] <= t_s + gravity_window_s)
+            acc = seq.imu[sel, 4:7] if np.any(sel) else seq.imu[:1, 4:7]
+            try:
+                R0 = gravity_alignment(acc) @ odo.manifest.R_bc
+            except DbvioRuntimeError as e:
+                raise DbvioRuntimeError(f"{seq_dir}: cannot align the first frame with gravity: {e}") from e
         try:
-            odo.step(seq.load_rgb(i), block, timestamp=t_s, depth=seq.load_depth(i) if use_depth else None)
+            odo.step(seq.load_rgb(i), block, timestamp=t_s, depth=seq.load_depth(i) if use_depth else None,
+                     R_world_cam0=R0)
             pending = np.empty((0, 7))
         except DbvioRuntimeError as e:
             skipped += 1
@@ -94,12 +113,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads per graph")
     ap.add_argument("--depth-model", default=None, help="monocular depth ONNX model (when the sequence has no depth)")
     ap.add_argument("--depth-preset", default="depth_anything_v2", help="depth_anything_v2 or metric3d")
+    ap.add_argument("--gravity-window-s", type=float, default=GRAVITY_ALIGN_WINDOW_S,
+                    help="IMU seconds after the first frame averaged for the initial gravity alignment")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     try:
         odo = run_sequence(args.model_dir, args.sequence_dir, args.threads, args.quiet, args.depth_model,
-                           args.depth_preset)
+                           args.depth_preset, args.gravity_window_s)
         odo.write_trajectory(args.out, args.format)
         if args.format == "kitti":
             from .trajectory_io import write_times

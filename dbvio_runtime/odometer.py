@@ -167,6 +167,16 @@ class Odometer:
         return cls(manifest, sessions, opts, depth_source)
 
     @property
+    def initialised(self) -> bool:
+        """Whether the first frame of the current stream has been accepted."""
+        return self._initialised
+
+    @property
+    def index(self) -> int:
+        """Index of the last accepted frame (0 after the first)."""
+        return self._index
+
+    @property
     def providers(self) -> dict[str, tuple[str, ...]]:
         """The execution providers each session really runs on."""
         return {n: s.providers for n, s in self._sessions.items()}

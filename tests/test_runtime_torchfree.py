@@ -68,8 +68,10 @@ def test_torch_free_dbvio_run_reproduces_the_torch_trajectory(full, sequence, tm
     assert "LEAKED []" in proc.stdout
     tum = read_tum(out)
     np.testing.assert_allclose(tum.times_s, stream.frame_times_s, atol=1e-9)
-    # the CLI lets the odometer align the first IMU block with gravity: the reference does the same
-    R0 = gravity_alignment(stream.blocks[0][:, 4:7]) @ R_BC
+    # the CLI aligns the IMU of [t0 - 1 ms, t0 + 0.5 s] with gravity, as the training side does
+    t0 = stream.frame_times_s[0]
+    sel = (stream.imu[:, 0] >= t0 - 1e-3) & (stream.imu[:, 0] <= t0 + 0.5)
+    R0 = gravity_alignment(stream.imu[sel, 4:7]) @ R_BC
     ref = torch_reference_poses(model, stream, R0, R_BC)
     got_rel = se3_to_rotvec_trans(se3_relative(tum.T_world_cam[:-1], tum.T_world_cam[1:]))
     assert np.abs(got_rel - ref).max() <= 1e-4
@@ -128,3 +130,10 @@ def test_cli_reports_a_model_that_needs_depth(full, sequence, tmp_path, capsys):
     shutil.rmtree(nodepth / "mav0" / "depth0")
     assert main([str(model_dir), str(nodepth), "--out", str(tmp_path / "t.txt"), "--quiet"]) == 2
     assert "needs depth" in capsys.readouterr().err
+
+
+def test_cli_gravity_window_matches_the_training_side():
+    from dbvio_runtime.cli import GRAVITY_ALIGN_WINDOW_S
+    from dbvio_train.data.sequence import GRAVITY_ALIGN_WINDOW_S as TRAIN_WINDOW_S
+
+    assert GRAVITY_ALIGN_WINDOW_S == TRAIN_WINDOW_S
