@@ -91,8 +91,9 @@ def _export_legacy(piece: GraphPiece, path: Path) -> None:
                           dynamic_axes=dyn, do_constant_folding=True)
 
 
-def export_piece(piece: GraphPiece, path: Path, exporter: str = "auto") -> str:
-    """Export one piece to ``path``; returns the exporter used ("dynamo" or "torchscript")."""
+def export_piece(piece: GraphPiece, path: Path, exporter: str = "auto") -> tuple[str, float]:
+    """Export one piece to ``path``; returns the exporter used ("dynamo": ``torch.onnx.export(dynamo=True)``,
+    "torchscript": the TorchScript-based ``dynamo=False`` exporter) and the parity max abs error."""
     import onnx
 
     piece.module.eval()
@@ -102,8 +103,7 @@ def export_piece(piece: GraphPiece, path: Path, exporter: str = "auto") -> str:
             (_export_dynamo if kind == "dynamo" else _export_legacy)(piece, path)
             proto = onnx.load(str(path))
             onnx.checker.check_model(proto, full_check=True)
-            _check_parity(piece, path)
-            return kind
+            return kind, _check_parity(piece, path)
         except Exception as e:  # try the next exporter, report all failures
             errors.append(f"{kind}: {type(e).__name__}: {e}")
     raise ExportError(f"graph {piece.name!r} failed to export: " + " | ".join(errors))
@@ -240,9 +240,9 @@ def export_model(model: Any, out_dir: str | Path, meta: dict[str, Any] | None = 
         graphs = []
         for p in pieces:
             path = root / f"{p.name}.onnx"
-            used = export_piece(p, path, exporter)
+            used, err = export_piece(p, path, exporter)
             entry = _graph_entry(p.name, path, root, used)
-            entry["parity_max_abs"] = _check_parity(p, path)
+            entry["parity_max_abs"] = err
             graphs.append(entry)
         T_bc = np.asarray(meta.get("T_body_cam", np.eye(4)), dtype=np.float64)
         dn = meta.get("depth_normalisation") or {}

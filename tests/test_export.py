@@ -179,8 +179,13 @@ def test_cli_exports_a_checkpoint(tmp_path):
     torch.save({"format_version": 1, "model": model.state_dict(), "model_config": model.cfg.to_dict(),
                 "meta": {"dataset": "unit", "commit": "abc", "metrics": {"t_rel_pct": 1.5}}}, ckpt)
     out = tmp_path / "out"
-    assert main(["--checkpoint", str(ckpt), "--out", str(out), "--exporter", "torchscript"]) == 0
+    assert main(["--checkpoint", str(ckpt), "--out", str(out), "--exporter", "torchscript", "--int8",
+                 "--torchscript"]) == 0
     m = Manifest.load(out)
+    doc = json.loads((out / "manifest.json").read_text())
+    assert doc["variants"] == {"int8": "int8/manifest.json"} and len(doc["torchscript"]) == len(m.graphs)
+    assert Manifest.load(out / "int8").precision == "int8"
+    assert all((out / e["file"]).is_file() for e in doc["torchscript"])
     assert m.meta["dataset"] == "unit" and m.meta["metrics"] == {"t_rel_pct": 1.5}
     assert [g.name for g in m.graphs] == ["rgb_encoder", "visual_fusion", "inertial_raw", "inertial_age",
                                           "branch_rot", "branch_trans"]

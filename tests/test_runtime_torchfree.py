@@ -137,3 +137,14 @@ def test_cli_gravity_window_matches_the_training_side():
     from dbvio_train.data.sequence import GRAVITY_ALIGN_WINDOW_S as TRAIN_WINDOW_S
 
     assert GRAVITY_ALIGN_WINDOW_S == TRAIN_WINDOW_S
+
+
+def test_importing_the_runtime_is_light():
+    code = ("import sys, time; t = time.perf_counter(); import dbvio_runtime, dbvio_runtime.odometer, "
+            "dbvio_runtime.manifest, dbvio_runtime.depth, dbvio_runtime.cli; dt = time.perf_counter() - t; "
+            "heavy = sorted({'torch', 'onnx', 'onnxruntime', 'cv2', 'dbvio_train'} & set(sys.modules)); "
+            "print(dt, heavy)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True).stdout
+    dt, heavy = out.split(" ", 1)
+    assert heavy.strip() == "[]"
+    assert float(dt) < 0.5
