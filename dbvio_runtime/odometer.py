@@ -86,6 +86,18 @@ class OdometerOptions:
     #: keep the accumulated trajectory in memory for :meth:`Odometer.write_trajectory`
     keep_trajectory: bool = True
 
+    def __post_init__(self) -> None:
+        for name in ("max_gap_s", "max_imu_gap_s", "max_abs_gyro_rad_s", "max_abs_acc_m_s2"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v < float("inf")):
+                raise InputError(f"OdometerOptions.{name} must be a positive finite number, got {v!r}")
+        tol = self.edge_tolerance_s
+        if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not (0 <= tol < float("inf")):
+            raise InputError(f"OdometerOptions.edge_tolerance_s must be >= 0, got {tol!r}")
+        if isinstance(self.max_imu_samples, bool) or not isinstance(self.max_imu_samples, int) \
+                or self.max_imu_samples < 2:
+            raise InputError(f"OdometerOptions.max_imu_samples must be an int >= 2, got {self.max_imu_samples!r}")
+
 
 @dataclass(frozen=True)
 class StepResult:
@@ -117,6 +129,16 @@ class OdometerState:
     pose: NDArray[np.float64]
     times_s: tuple[float, ...] = field(default=())
     poses: tuple[NDArray[np.float64], ...] = field(default=())
+
+
+def _asarray(x: object, name: str) -> NDArray:
+    """``np.asarray`` that turns NumPy's own failures (ragged lists, odd objects) into InputError."""
+    if isinstance(x, np.ndarray):
+        return x
+    try:
+        return np.asarray(x)
+    except (ValueError, TypeError) as e:
+        raise InputError(f"{name}: not convertible to an array: {e}") from None
 
 
 def _ro(a: NDArray) -> NDArray:
@@ -255,7 +277,7 @@ class Odometer:
 
     # ------------------------------------------------------------------ validation (pure)
     def _check_imu_block(self, imu: object) -> NDArray[np.float64]:
-        a = np.asarray(imu)
+        a = _asarray(imu, "imu")
         if a.dtype.kind not in "fiu" or a.dtype == np.bool_:
             raise InputError(f"imu: expected a real numeric array of shape (n, 7), got dtype {a.dtype}")
         if a.ndim == 1 and a.size == 0:
@@ -293,7 +315,7 @@ class Odometer:
 
     @staticmethod
     def _check_rotation(R: object) -> NDArray[np.float64]:
-        a = np.asarray(R)
+        a = _asarray(R, "R_world_cam0")
         if a.dtype.kind not in "fiu" or a.shape != (3, 3):
             raise InputError(f"R_world_cam0: expected a (3, 3) rotation matrix, got {a.shape} {a.dtype}")
         a = a.astype(np.float64)
@@ -307,7 +329,7 @@ class Odometer:
         if not self.manifest.depth_required:
             return None
         if depth is not None:
-            d = check_depth_map(depth)
+            d = check_depth_map(_asarray(depth, "depth"))
             if d.shape[:2] != frame.shape[:2]:
                 raise InputError(f"depth: shape {d.shape} differs from the frame's {frame.shape[:2]}")
             return preprocess_depth(d, self._h, self._w, self.manifest.depth_normalisation)
@@ -319,7 +341,7 @@ class Odometer:
     def step(self, frame: ArrayLike, imu: ArrayLike, timestamp: float | None = None,
              depth: ArrayLike | None = None, R_world_cam0: ArrayLike | None = None) -> StepResult:
         """Process one frame and the IMU since the previous one (see the module docstring)."""
-        frame_a = np.asarray(frame)
+        frame_a = _asarray(frame, "frame")
         if frame_a.dtype != np.uint8 or frame_a.ndim != 3 or frame_a.shape[2] != 3:
             raise InputError(f"frame: expected uint8 (H, W, 3) RGB, got {frame_a.dtype} {frame_a.shape}")
         if self._frame_shape is not None and frame_a.shape != self._frame_shape:

@@ -91,6 +91,9 @@ def bad_calls(stream):
         ("frame other size", dict(g, frame=np.ascontiguousarray(f[:-2])), InputError),
         ("frame tiny", dict(g, frame=f[:4, :4]), InputError),
         ("frame as list", dict(g, frame=[[1, 2, 3]]), InputError),
+        ("frame ragged", dict(g, frame=[[1, 2, 3], [4]]), InputError),
+        ("imu ragged", dict(g, imu=[[1.0] * 7, [2.0] * 6]), InputError),
+        ("imu None", dict(g, imu=None), InputError),
         ("imu wrong columns", dict(g, imu=blk[:, :6]), InputError),
         ("imu 1-D", dict(g, imu=blk[0]), InputError),
         ("imu strings", dict(g, imu=np.array([["a"] * 7])), InputError),
@@ -118,10 +121,10 @@ def bad_calls(stream):
     ]
 
 
-@pytest.mark.parametrize("k", range(29))
+@pytest.mark.parametrize("k", range(32))
 def test_bad_call_raises_specific_error_and_keeps_state(warm, stream, full, k):
     calls = bad_calls(stream)
-    assert len(calls) == 29
+    assert len(calls) == 32
     label, kwargs, err = calls[k]
     before = warm.state()
     with pytest.raises(err):
@@ -163,6 +166,13 @@ def test_first_step_errors(full, stream):
         assert_same_state(before, odo.state())
 
 
+def test_options_are_validated():
+    for bad in (dict(max_gap_s=0), dict(max_gap_s=float("nan")), dict(edge_tolerance_s=-1.0),
+                dict(max_imu_samples=1), dict(max_imu_gap_s=True)):
+        with pytest.raises(InputError):
+            OdometerOptions(**bad)
+
+
 def test_load_state_refuses_foreign_or_malformed(warm, full):
     snap = warm.state()
     with pytest.raises(StateError):
@@ -185,7 +195,7 @@ def bad_step(draw, stream):
     """A (kwargs) for frame N_WARM with one or more random corruptions."""
     g = good_args(stream, N_WARM)
     kind = draw(st.sampled_from(["frame_shape", "frame_dtype", "imu_shape", "imu_values", "imu_rows",
-                                 "imu_times", "timestamp", "depth"]))
+                                 "imu_times", "timestamp", "depth", "garbage"]))
     if kind == "frame_shape":
         shape = draw(st.tuples(st.integers(0, 50), st.integers(0, 80), st.integers(0, 5)))
         if shape == g["frame"].shape:
@@ -228,6 +238,9 @@ def bad_step(draw, stream):
             st.floats(float(stream.frame_times_s[N_WARM - 1]) + 0.6, 1e12),
             st.just(np.nan), st.just(np.inf), st.just(None) if False else st.just("t"),
         ))
+    elif kind == "garbage":
+        arg = draw(st.sampled_from(["frame", "imu", "depth", "timestamp"]))
+        g[arg] = draw(st.sampled_from(["x", {}, [[1.0], [1.0, 2.0]], object(), b"\x00" * 7, 3 + 4j]))
     else:
         d = draw(st.sampled_from(["none", "int", "shape"]))
         g["depth"] = None if d == "none" else (g["depth"].astype(np.int64) if d == "int" else g["depth"][:5])
