@@ -44,19 +44,20 @@ def test_imu_window_rule_shares_end_samples():
 def test_age_is_integrated_once_like_the_runtime():
     seq = make_sequence("mav", seconds=3.0, seed=0, height=16, width=32)
     phi = seq.age_phi(10)
-    integ = AttitudeIntegrator(seq.R_bc, seq.T_world_cam[0, :3, :3])
+    integ = AttitudeIntegrator(seq.R_bc, seq.initial_attitude)
     ref = np.stack([integ.step(w) for w in seq.imu_windows(10)])
     np.testing.assert_array_equal(phi, ref)
-    # with the noisy (ADIS16448) gyro the carried attitude stays within a degree of GT over 3 s
+    # the attitude change integrated by AGE matches GT's over 3 s with the noisy (ADIS16448) gyro
+    # (the start itself is gravity-aligned with yaw 0, as in the runtime, so compare changes)
     from dbvio_runtime.geometry import rotation_angle, so3_exp
 
-    R_end = so3_exp(phi[-1, -1])
-    assert np.degrees(rotation_angle(R_end.T @ seq.T_world_cam[-1, :3, :3])) < 1.0
+    change_age = so3_exp(phi[0, 0]).T @ so3_exp(phi[-1, -1])
+    change_gt = seq.T_world_cam[0, :3, :3].T @ seq.T_world_cam[-1, :3, :3]
+    assert np.degrees(rotation_angle(change_age.T @ change_gt)) < 1.0
 
 
-def test_initial_attitude_from_gravity_when_world_not_aligned():
+def test_initial_attitude_is_gravity_alignment_like_the_runtime():
     s = _toy()
-    s.gt_world_gravity_aligned = False
     np.testing.assert_allclose(s.initial_attitude, np.eye(3), atol=1e-12)  # acc along body z, R_bc = I
 
 

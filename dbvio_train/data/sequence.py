@@ -33,9 +33,9 @@ class Sequence:
 
     ``rgb_loader(i)`` returns frame *i* as uint8 ``(H, W, 3)`` **RGB**; ``depth_loader(i)``
     float32 ``(H, W)`` metres (holes 0/NaN) or the loader is ``None`` when the source has no
-    depth.  ``gt_world_gravity_aligned`` says whether the GT world has z up (synthetic,
-    EuRoC): then the initial attitude comes from GT, otherwise (KITTI: world = first camera)
-    from the gravity direction the first IMU samples measure.
+    depth.  ``gt_world_gravity_aligned`` records whether the GT world has z up (synthetic,
+    EuRoC) or not (KITTI: world = first camera); the AGE start never uses it (see
+    :attr:`initial_attitude`).
     """
 
     def __init__(
@@ -131,9 +131,13 @@ class Sequence:
     # -------------------------------------------------------- derived targets
     @property
     def initial_attitude(self) -> NDArray[np.float64]:
-        """``R_world_cam`` of frame 0 in a gravity-aligned (z up) world: AGE's start."""
-        if self.gt_world_gravity_aligned:
-            return self.T_world_cam[0, :3, :3].copy()
+        """``R_world_cam`` of frame 0 in a gravity-aligned (z up, yaw 0) world: AGE's start.
+
+        Computed exactly as the runtime does (``dbvio-run``; an application passes the same):
+        gravity alignment of the accelerometer over the first ``GRAVITY_ALIGN_WINDOW_S``,
+        composed with ``R_bc`` -- never from ground truth, even where it is gravity aligned,
+        so training sees the attitude sequences the deployed odometer will compute.
+        """
         t0 = self.times_s[0]
         sel = (self.imu[:, 0] >= t0 - 1e-3) & (self.imu[:, 0] <= t0 + GRAVITY_ALIGN_WINDOW_S)
         acc = self.imu[sel, 4:7] if np.count_nonzero(sel) >= 1 else self.imu[:1, 4:7]
