@@ -15,7 +15,9 @@ Step contract
   arrived since the previous frame, at any rate.  The odometer keeps the tail of the
   previous block (from its last sample at or before the previous frame time), so the
   pair's window ``[t_prev, t]`` starts covered; the block must reach ``t`` (within
-  ``options.edge_tolerance_s``).  It is resampled to the manifest's ``k + 1`` samples
+  ``options.edge_tolerance_s``): deliver the samples up to and including the first one at
+  or after the frame time (samples beyond ``t`` are kept for the next window, never lost).
+  If the stream gets stuck (e.g. the IMU starts after the first frame), call ``reset()``.  It is resampled to the manifest's ``k + 1`` samples
   with :func:`dbvio_runtime.imu.resample_imu` (the training side's window rule).  An IMU
   dropout longer than ``options.max_imu_gap_s`` inside the interval is refused
   (``ImuWindowError``), as is a frame interval longer than ``options.max_gap_s``
