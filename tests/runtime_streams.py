@@ -6,6 +6,7 @@ the torch helpers import torch inside the functions.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,6 +64,20 @@ def make_stream(n_frames: int = 101, hw: tuple[int, int] = (40, 72), fps: float 
     return Stream(np.ascontiguousarray(frames), depths, frame_t, imu, blocks)
 
 
+@contextmanager
+def torch_threads(n: int = 1):
+    """Run torch with ``n`` threads and restore the caller's count (the machine is shared: a
+    2-thread OpenMP pool on a loaded 2-core box is ~50x slower for these tiny models)."""
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
 def tiny_model(seed: int = 0, **overrides):
     """A random-init tiny DBVIO in eval mode with realistic BatchNorm statistics."""
     import torch
@@ -80,7 +95,7 @@ def tiny_model(seed: int = 0, **overrides):
     model.train()
     g = torch.Generator().manual_seed(seed)
     k1 = cfg.imu_samples
-    with torch.no_grad():
+    with torch.no_grad(), torch_threads(1):
         for _ in range(3):
             rgb = torch.rand(4, 3, 3, cfg.height, cfg.width, generator=g) - 0.5
             depth = torch.rand(4, 3, 1, cfg.height, cfg.width, generator=g)
@@ -116,7 +131,7 @@ def torch_reference_poses(model, stream: Stream, R_world_cam0: np.ndarray, R_bc:
     rgb = np.stack([preprocess_rgb(f, cfg.height, cfg.width) for f in stream.frames])
     depth = np.stack([preprocess_depth(d, cfg.height, cfg.width, depth_norm) for d in stream.depths])
     imu_w, phi = reference_windows(stream, cfg.imu_samples, R_world_cam0, R_bc)
-    with torch.no_grad():
+    with torch.no_grad(), torch_threads(1):
         poses, _ = model(torch.from_numpy(rgb)[None], torch.from_numpy(depth)[None] if cfg.use_dgf else None,
                          torch.from_numpy(imu_w)[None], torch.from_numpy(phi)[None] if cfg.use_age else None)
     return poses[0].double().numpy()
@@ -137,18 +152,16 @@ _EXPORTS: dict = {}
 def exported_tiny(tmp_root, name: str = "full", exporter: str = "auto", **overrides):
     """``(model, model_dir)``: a tiny model exported once per test session (cached by name)."""
     if name not in _EXPORTS:
-        import torch
-
         from export.to_onnx import export_model
 
-        torch.set_num_threads(1)
         model = tiny_model(**overrides)
         T_bc = np.eye(4)
         T_bc[:3, :3] = R_BC
         T_bc[:3, 3] = [0.1, -0.02, 0.05]
-        out = export_model(model, tmp_root / name, exporter=exporter,
-                           meta={"dataset": "random-init (tests)", "commit": "test", "metrics": {"ate_m": None},
-                                 "T_body_cam": T_bc, "imu_rate_hz": 200.0})
+        with torch_threads(1):
+            out = export_model(model, tmp_root / name, exporter=exporter,
+                               meta={"dataset": "random-init (tests)", "commit": "test", "metrics": {"ate_m": None},
+                                     "T_body_cam": T_bc, "imu_rate_hz": 200.0})
         _EXPORTS[name] = (model, out)
     return _EXPORTS[name]
 

@@ -15,9 +15,15 @@ from dbvio_runtime.manifest import sha256_file  # noqa: E402
 from dbvio_runtime.sessions import GraphSession  # noqa: E402
 from export.graphs import build_pieces  # noqa: E402
 from runtime_streams import R_BC, TINY_CONFIG, exported_tiny, make_stream, run_odometer, tiny_model  # noqa: E402
-from runtime_streams import torch_reference_poses  # noqa: E402
+from runtime_streams import torch_reference_poses, torch_threads  # noqa: E402
 
 R0 = np.eye(3)
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    with torch_threads(1):
+        yield
 
 
 @pytest.fixture(scope="session")

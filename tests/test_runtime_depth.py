@@ -18,7 +18,7 @@ from dbvio_runtime.depth import (  # noqa: E402
 )
 from dbvio_runtime.errors import InputError, ModelIntegrityError  # noqa: E402
 from dbvio_runtime.preprocess import DepthNormalisation, preprocess_depth, preprocess_rgb  # noqa: E402
-from runtime_streams import R_BC, exported_tiny, make_stream, reference_windows  # noqa: E402
+from runtime_streams import R_BC, exported_tiny, make_stream, reference_windows, torch_threads  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore:You are using the legacy TorchScript-based ONNX export")
 R0 = np.eye(3)
@@ -83,7 +83,7 @@ def test_odometer_runs_the_depth_network_and_matches_torch(full, depth_net):
     rgb = np.stack([preprocess_rgb(f, cfg.height, cfg.width) for f in stream.frames])
     depth = np.stack([_torch_depth_input(net, f, PRESET, cfg.height, cfg.width, norm) for f in stream.frames])
     imu_w, phi = reference_windows(stream, cfg.imu_samples, R0, R_BC)
-    with torch.no_grad():
+    with torch.no_grad(), torch_threads(1):
         ref, _ = model(*(torch.from_numpy(a)[None] for a in (rgb, depth, imu_w, phi)))
     got = np.array([np.concatenate([r.rotvec, r.trans]) for r in res[1:]])
     assert np.abs(got - ref[0].double().numpy()).max() <= 1e-4

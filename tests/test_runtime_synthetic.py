@@ -12,7 +12,7 @@ torch = pytest.importorskip("torch")
 from dbvio_runtime import Odometer  # noqa: E402
 from dbvio_runtime.euroc_reader import EurocSequence  # noqa: E402
 from dbvio_runtime.geometry import accumulate_poses, se3_exp_rt  # noqa: E402
-from runtime_streams import tiny_model  # noqa: E402
+from runtime_streams import tiny_model, torch_threads  # noqa: E402
 
 
 def test_training_pipeline_and_runtime_agree_on_a_synthetic_euroc_sequence(tmp_path):
@@ -21,18 +21,18 @@ def test_training_pipeline_and_runtime_agree_on_a_synthetic_euroc_sequence(tmp_p
     from dbvio_train.data.windows import VioWindowDataset
     from export.to_onnx import export_model
 
-    torch.set_num_threads(1)
     write_euroc(make_sequence("mav", seconds=5.0, height=32, width=64, seed=3), tmp_path / "seq")
     seq = load_euroc(tmp_path / "seq")
     assert len(seq) >= 101
     model = tiny_model(seed=5)
     cfg = model.cfg
-    model_dir = export_model(model, tmp_path / "model", exporter="torchscript",
-                             meta={"T_body_cam": seq.T_bc, "dataset": "synthetic mav seed 3 (held out)"})
+    with torch_threads(1):
+        model_dir = export_model(model, tmp_path / "model", exporter="torchscript",
+                                 meta={"T_body_cam": seq.T_bc, "dataset": "synthetic mav seed 3 (held out)"})
 
     ds = VioWindowDataset([seq], seq_len=len(seq), k=cfg.imu_samples - 1, height=cfg.height, width=cfg.width)
     item = ds[0]
-    with torch.no_grad():
+    with torch.no_grad(), torch_threads(1):
         ref, _ = model(item["rgb"][None], item["depth"][None], item["imu"][None], item["phi"][None])
     ref = ref[0].double().numpy()
 
