@@ -38,7 +38,7 @@ FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
 BATCH_DIM = "batch"
 #: tensors the odometer itself provides to the graphs each step (batch 1)
-RUNTIME_INPUTS = ("rgb_pair", "depth_pair", "imu", "imu_phi")
+RUNTIME_INPUTS = ("rgb_pair", "depth_pair", "imu", "imu_phi", "rot_prior")
 _DTYPES = ("float32", "float16", "int64", "int32", "uint8", "bool")
 #: a manifest above this size is not a manifest (refuse before parsing)
 MAX_MANIFEST_BYTES = 4 * 1024 * 1024
@@ -168,12 +168,18 @@ class Manifest:
         mpath = root / MANIFEST_NAME
         if not mpath.is_file():
             raise ManifestError(f"{mpath}: no {MANIFEST_NAME} in the model folder")
+        try:  # a manifest symlinked out of the folder would be read from outside it
+            mpath.resolve().relative_to(root)
+        except ValueError:
+            raise ModelIntegrityError(f"{mpath}: resolves to {mpath.resolve()}, outside the model folder") from None
         if mpath.stat().st_size > MAX_MANIFEST_BYTES:
             raise ManifestError(f"{mpath}: larger than {MAX_MANIFEST_BYTES} bytes, refusing to parse")
         try:
             doc = json.loads(mpath.read_text(encoding="utf-8"), parse_constant=_refuse_constant)
         except (UnicodeDecodeError, json.JSONDecodeError, ValueError) as e:
             raise ManifestError(f"{mpath}: not valid JSON: {e}") from e
+        except RecursionError:  # e.g. [[[[...]]]] nested deeper than the parser's stack
+            raise ManifestError(f"{mpath}: JSON nested too deeply to be a manifest") from None
         m = parse_manifest(doc, root)
         if verify:
             m.verify_files()
@@ -195,6 +201,11 @@ def _req(d: Any, key: str, typ: type | tuple[type, ...], where: str) -> Any:
     if not ok:
         raise ManifestError(f"manifest: {where}.{key} must be {_typename(typ)}, got {type(v).__name__}")
     return v
+
+
+def _is_number(v: Any) -> bool:
+    """A JSON number (bool is an int in Python, not a number in a manifest)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
 def _as_tuple(t: type | tuple[type, ...]) -> tuple[type, ...]:
@@ -303,8 +314,8 @@ def parse_manifest(doc: Any, root: Path) -> Manifest:
     if pre.get("color_order", "RGB") != "RGB":
         raise ManifestError(f"manifest: preprocessing.color_order {pre.get('color_order')!r} is not supported (RGB)")
     rgb_norm = pre.get("rgb_normalisation", {"scale": 1 / 255, "offset": -0.5})
-    if not (isinstance(rgb_norm, dict) and math.isclose(float(rgb_norm.get("scale", 0)), 1 / 255)
-            and math.isclose(float(rgb_norm.get("offset", 0)), -0.5)):
+    if not (isinstance(rgb_norm, dict) and all(_is_number(rgb_norm.get(k)) for k in ("scale", "offset"))
+            and math.isclose(float(rgb_norm["scale"]), 1 / 255) and math.isclose(float(rgb_norm["offset"]), -0.5)):
         raise ManifestError(f"manifest: preprocessing.rgb_normalisation {rgb_norm!r} is not x/255-0.5")
     dn = _req(pre, "depth_normalisation", dict, "preprocessing")
     dmin = float(_req(dn, "min_depth_m", (int, float), "preprocessing.depth_normalisation"))
@@ -320,7 +331,7 @@ def parse_manifest(doc: Any, root: Path) -> Manifest:
     if not 2 <= k1 <= 10_000:
         raise ManifestError(f"manifest: imu.samples_per_pair must be in [2, 10000], got {k1}")
     rate = imu.get("rate_hint_hz")
-    if rate is not None and (isinstance(rate, bool) or not isinstance(rate, (int, float)) or not rate > 0):
+    if rate is not None and (not _is_number(rate) or not 0 < rate < math.inf):
         raise ManifestError(f"manifest: imu.rate_hint_hz must be a positive number or null, got {rate!r}")
 
     T = np.asarray(_req(doc, "T_body_cam", list, "manifest"), dtype=object)
