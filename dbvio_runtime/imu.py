@@ -160,6 +160,20 @@ class AttitudeIntegrator:
         return res.phi
 
 
+def age_relative_rotation(phi: ArrayLike) -> NDArray[np.float64]:
+    """Rotation vector of a window's last AGE attitude in its first: ``log(exp(phi_0)^T exp(phi_k))``.
+
+    ``phi`` is ``(..., k+1, 3)`` (one window of :meth:`AttitudeIntegrator.step`); the result
+    ``(..., 3)`` is the camera's relative rotation over the frame pair from the gyro alone --
+    the prior the rotation branch corrects (``ModelConfig.age_rotation_prior``).
+    """
+    p = np.asarray(phi, dtype=np.float64)
+    if p.ndim < 2 or p.shape[-1] != 3 or p.shape[-2] < 2:
+        raise InputError(f"phi: expected (..., k+1 >= 2, 3), got {p.shape}")
+    R0, R1 = so3_exp(p[..., 0, :]), so3_exp(p[..., -1, :])
+    return so3_log(np.swapaxes(R0, -1, -2) @ R1)
+
+
 def gravity_alignment(acc_m_s2: ArrayLike) -> NDArray[np.float64]:
     """``R_world_body`` with roll/pitch from the mean specific force, yaw 0 (world z up).
 

@@ -60,7 +60,7 @@ from .errors import (
     TimestampError,
 )
 from .geometry import se3_exp_rt
-from .imu import DEFAULT_EDGE_TOLERANCE_S, AttitudeIntegrator, gravity_alignment, resample_imu
+from .imu import DEFAULT_EDGE_TOLERANCE_S, AttitudeIntegrator, age_relative_rotation, gravity_alignment, resample_imu
 from .manifest import Manifest
 from .preprocess import check_depth_map, preprocess_depth, preprocess_rgb
 
@@ -385,6 +385,7 @@ class Odometer:
         raw = window[:, 1:7].astype(np.float32)
         env["imu"] = raw[None]
         env["imu_phi"] = np.concatenate([raw, age.phi.astype(np.float32)], axis=1)[None]
+        env["rot_prior"] = age_relative_rotation(age.phi).astype(np.float32)[None]
         for name in self._order:
             env.update(self._sessions[name].run(env))
         pose_vec = np.concatenate([np.asarray(env[n], dtype=np.float64).reshape(-1) for n in self.manifest.pose_outputs])

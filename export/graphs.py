@@ -8,9 +8,12 @@ One graph per piece, wired by tensor name (the runtime's manifest contract,
     visual_fusion  rgb_features [, depth_features]       -> f_v
     inertial_raw   imu (B,k+1,6)                         -> f_raw
     inertial_age   imu_phi (B,k+1,9) = [imu, phi]        -> f_age               (AGE only)
-    branch_rot     f_v, f_age|f_raw, h_rot, c_rot        -> rotvec, h_rot_out, c_rot_out
+    branch_rot     f_v, f_age|f_raw, h_rot, c_rot [, rot_prior (B,3)] -> rotvec, h_rot_out, c_rot_out
     branch_trans   f_v, f_raw, h_trans, c_trans          -> trans, h_trans_out, c_trans_out
-    branch_single  f_v, f_age|f_raw, h_single, c_single  -> pose, h_single_out, c_single_out
+    branch_single  f_v, f_age|f_raw, h_single, c_single [, rot_prior] -> pose, h_single_out, c_single_out
+
+``rot_prior`` (the AGE relative rotation, ``ModelConfig.age_rotation_prior``) is computed by
+the runtime in NumPy (:func:`dbvio_runtime.imu.age_relative_rotation`).
 
 A branch graph is CMF + one step of the stacked LSTM cells + the FC head, with the
 recurrent state as explicit inputs and outputs.  The pair is channel-stacked before the
@@ -97,9 +100,14 @@ def build_pieces(model: DBVIO, decoder: str | None = None, batch: int = 2, seed:
     for name, mod, feat, out, tag in branches:
         ex = (rnd(batch, cfg.visual_dim), rnd(batch, cfg.imu_dim),
               rnd(layers, batch, hidden) * 0.5, rnd(layers, batch, hidden) * 0.5)
+        names, axes = ["f_v", feat, f"h_{tag}", f"c_{tag}"], [0, 0, 1, 1]
+        if mod.rotation_residual:
+            ex += (rnd(batch, 3) * 0.05,)
+            names.append("rot_prior")
+            axes.append(0)
         pieces.append(GraphPiece(
-            name, mod, ["f_v", feat, f"h_{tag}", f"c_{tag}"], [out, f"h_{tag}_out", f"c_{tag}_out"], ex,
-            [0, 0, 1, 1], [(f"h_{tag}", f"h_{tag}_out"), (f"c_{tag}", f"c_{tag}_out")],
+            name, mod, names, [out, f"h_{tag}_out", f"c_{tag}_out"], ex,
+            axes, [(f"h_{tag}", f"h_{tag}_out"), (f"c_{tag}", f"c_{tag}_out")],
         ))
     return pieces
 

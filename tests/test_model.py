@@ -219,3 +219,40 @@ def test_branch_exports_to_onnx_and_matches_onnxruntime(tmp_path):
         ref = branch(*args)
     for g, r in zip(got, ref):
         torch.testing.assert_close(torch.from_numpy(g), r, atol=1e-5, rtol=1e-4)
+
+
+def test_rotation_prior_matches_the_runtime_numpy_definition():
+    """The torch prior inside the model and the NumPy one the runtime feeds are one definition."""
+    import numpy as np
+
+    from dbvio_runtime.imu import AttitudeIntegrator, age_relative_rotation
+    from dbvio_runtime.geometry import so3_exp, so3_log
+
+    rng = np.random.default_rng(0)
+    integ = AttitudeIntegrator(so3_exp(rng.normal(size=3)), so3_exp(np.array([0.0, 0.0, 3.1])))  # near pi
+    windows = []
+    t = 0.0
+    for _ in range(6):
+        w = np.column_stack([t + np.linspace(0, 0.1, 11), rng.normal(size=(11, 3)) * 2.0, np.zeros((11, 3))])
+        R_before = integ.attitude
+        phi = integ.step(w)
+        windows.append(phi)
+        np.testing.assert_allclose(so3_exp(age_relative_rotation(phi)), R_before.T @ integ.attitude, atol=1e-9)
+        t += 0.1
+    phi = np.stack(windows)
+    model = DBVIO(ModelConfig(height=32, width=64, width_mult=0.125))
+    ours = model.rotation_prior(torch.from_numpy(phi)).numpy()
+    np.testing.assert_allclose(ours, age_relative_rotation(phi), atol=1e-9)
+
+
+def test_rotation_branch_starts_at_the_age_prior():
+    cfg = ModelConfig(height=32, width=64, width_mult=0.125, visual_dim=32, imu_dim=32, cmf_dim=16,
+                      cmf_heads=2, hidden_size=16)
+    model = DBVIO(cfg).eval()
+    b, k1 = 2, cfg.imu_samples
+    phi = torch.cumsum(torch.randn(b, k1, 3) * 0.01, 1)
+    out, _ = model.step(torch.randn(b, 6, 32, 64), torch.rand(b, 2, 32, 64), torch.randn(b, k1, 6), phi,
+                        model.initial_state(b))
+    torch.testing.assert_close(out[:, :3], model.rotation_prior(phi))
+    off = DBVIO(cfg.replace(age_rotation_prior=False))
+    assert not off.branch_rot.rotation_residual and model.branch_rot.rotation_residual

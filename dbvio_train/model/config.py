@@ -24,6 +24,10 @@ class ModelConfig:
         use_db: dual-branch decoder (False = the single-LSTM "w/o DB" ablation).
         use_dgf: depth-guided fusion (False = RGB encoder alone).
         use_age: attitude-guided encoding (False = the rotation branch gets the raw IMU feature).
+        age_rotation_prior: with AGE, the rotation output is the AGE relative rotation of the
+            window (``dbvio_runtime.imu.age_relative_rotation``) plus the branch's regressed
+            correction -- dbvio's addition to the paper (its AGE only feeds the encoder), which
+            spares the network learning gyro integration to 1e-4 rad; ``paper()`` turns it off.
         imu_samples: IMU samples per frame pair, k + 1 (11 on KITTI).
         visual_dim, imu_dim: sizes of f_v and f_i / f~_i.
         cmf_dim, cmf_heads: token width and attention heads of the cross-modal fusion.
@@ -37,6 +41,7 @@ class ModelConfig:
     use_db: bool = True
     use_dgf: bool = True
     use_age: bool = True
+    age_rotation_prior: bool = True
     imu_samples: int = 11
     visual_dim: int = 128
     imu_dim: int = 64
@@ -52,7 +57,7 @@ class ModelConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise InputError(f"ModelConfig.{name} must be a positive int, got {v!r}")
-        for name in ("use_db", "use_dgf", "use_age"):
+        for name in ("use_db", "use_dgf", "use_age", "age_rotation_prior"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"ModelConfig.{name} must be a bool, got {getattr(self, name)!r}")
         if self.height < 8 or self.width < 8:
@@ -76,7 +81,7 @@ class ModelConfig:
     def paper(cls) -> "ModelConfig":
         """The paper's network: 256x512, FlowNetS channels, visual 512, IMU 256, LSTM 2 x 1024."""
         return cls(height=256, width=512, width_mult=1.0, visual_dim=512, imu_dim=256, cmf_dim=64,
-                   cmf_heads=4, hidden_size=1024, lstm_layers=2, dropout=0.2)
+                   cmf_heads=4, hidden_size=1024, lstm_layers=2, dropout=0.2, age_rotation_prior=False)
 
     @classmethod
     def small(cls) -> "ModelConfig":

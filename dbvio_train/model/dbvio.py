@@ -6,8 +6,11 @@ One step (frame pair t -> t+1, paper Fig. 1)::
     depth pair (B,2,H,W)-> depth_encoder -> F_d ----+-> visual_fusion -> f_v
     imu (B,k+1,6)               -> inertial_raw -> f~_i
     [imu, phi] (B,k+1,9)        -> inertial_age -> f_i        (raw f~_i if not use_age)
-    dual:   branch_rot(f_v, f_i, h_r, c_r) -> rotvec;  branch_trans(f_v, f~_i, h_t, c_t) -> trans
+    dual:   branch_rot(f_v, f_i, h_r, c_r[, prior]) -> rotvec;  branch_trans(f_v, f~_i, h_t, c_t) -> trans
     single: branch_single(f_v, f_i, h, c) -> [rotvec, trans]
+
+With ``cfg.age_rotation_prior`` (and AGE) the rotation branch outputs a correction to
+``prior = log(exp(phi_0)^T exp(phi_k))``, the window's relative rotation integrated by AGE.
 
 ``forward`` over a window is literally the Python loop of :meth:`DBVIO.step` carrying the
 state, so the per-step ONNX graphs reproduce training exactly.  Output poses are
@@ -35,6 +38,7 @@ from torch import Tensor, nn
 
 from dbvio_runtime.errors import InputError, StateError
 
+from ..geometry_torch import so3_exp, so3_log
 from .config import ModelConfig
 from .decoder import Branch
 from .encoders import FlowNetEncoder
@@ -61,13 +65,14 @@ class DBVIO(nn.Module):
         self.inertial_raw = InertialEncoder(6, cfg.imu_samples, cfg.imu_dim, wm, cfg.dropout)
         self.inertial_age = InertialEncoder(9, cfg.imu_samples, cfg.imu_dim, wm, cfg.dropout) if cfg.use_age else None
 
-        def branch(out_dim: int) -> Branch:
+        def branch(out_dim: int, residual: bool = False) -> Branch:
             return Branch(out_dim, cfg.visual_dim, cfg.imu_dim, cfg.cmf_dim, cfg.cmf_heads, cfg.hidden_size,
-                          cfg.lstm_layers, cfg.dropout)
+                          cfg.lstm_layers, cfg.dropout, rotation_residual=residual)
 
-        self.branch_rot = branch(3) if cfg.use_db else None
+        prior = cfg.use_age and cfg.age_rotation_prior
+        self.branch_rot = branch(3, prior) if cfg.use_db else None
         self.branch_trans = branch(3) if cfg.use_db else None
-        self.branch_single = branch(6)
+        self.branch_single = branch(6, prior and not cfg.use_db)
         self._frontend_frozen = False
 
     # ------------------------------------------------------------------ helpers
@@ -87,6 +92,16 @@ class DBVIO(nn.Module):
     def single_inertial(self) -> str:
         """``"age"`` or ``"raw"``: the inertial feature of the single branch (module docstring)."""
         return "age" if (self.cfg.use_age and not self.cfg.use_db) else "raw"
+
+    def rotation_prior(self, phi: Tensor | None) -> Tensor:
+        """``phi (B,k+1,3) -> (B,3)``: the AGE relative rotation of the window (the rotation prior).
+
+        The torch twin of :func:`dbvio_runtime.imu.age_relative_rotation` (tested against it).
+        """
+        if phi is None:
+            raise InputError("phi (AGE attitude, (B, k+1, 3)) is required for the AGE rotation prior")
+        R0, R1 = so3_exp(phi[:, 0]), so3_exp(phi[:, -1])
+        return so3_log(R0.transpose(-1, -2) @ R1)
 
     @property
     def uses_raw_inertial(self) -> bool:
@@ -158,11 +173,13 @@ class DBVIO(nn.Module):
         f_v = self.encode_visual(rgb_pair, depth_pair)
         if d == "single":
             f_i = self.encode_age(imu, phi) if self.single_inertial == "age" else self.inertial_raw(imu)
-            pose, h, c = self.branch_single(f_v, f_i, *state)
+            prior = self.rotation_prior(phi) if self.branch_single.rotation_residual else None
+            pose, h, c = self.branch_single(f_v, f_i, *state, prior)
             return pose, (h, c)
         f_i_rot, f_i_trans = self.encode_inertial(imu, phi)
         h_r, c_r, h_t, c_t = state
-        rot, h_r, c_r = self.branch_rot(f_v, f_i_rot, h_r, c_r)
+        prior = self.rotation_prior(phi) if self.branch_rot.rotation_residual else None
+        rot, h_r, c_r = self.branch_rot(f_v, f_i_rot, h_r, c_r, prior)
         trans, h_t, c_t = self.branch_trans(f_v, f_i_trans, h_t, c_t)
         return torch.cat([rot, trans], -1), (h_r, c_r, h_t, c_t)
 

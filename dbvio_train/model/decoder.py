@@ -61,15 +61,18 @@ class LSTMStepCell(nn.Module):
 class Branch(nn.Module):
     """One decoder branch: ``CMF(f_v, f_inertial) -> LSTMStepCell -> FC head``.
 
-    ``forward(f_v, f_inertial, h, c) -> (out (B, out_dim), h', c')``.  The rotation
-    branch regresses the rotation vector (rad), the translation branch the translation
-    (m, in the previous camera frame), the single branch both as ``[rotvec, trans]``.
+    ``forward(f_v, f_inertial, h, c, rot_prior=None) -> (out (B, out_dim), h', c')``.  The
+    rotation branch regresses the rotation vector (rad), the translation branch the
+    translation (m, in the previous camera frame), the single branch both as ``[rotvec,
+    trans]``.  With ``rot_prior (B, 3)`` the head's first three outputs are a correction
+    added to it (``ModelConfig.age_rotation_prior``).
     """
 
     def __init__(self, out_dim: int, visual_dim: int, imu_dim: int, cmf_dim: int, cmf_heads: int,
-                 hidden_size: int, lstm_layers: int, dropout: float = 0.0):
+                 hidden_size: int, lstm_layers: int, dropout: float = 0.0, rotation_residual: bool = False):
         super().__init__()
         self.out_dim = out_dim
+        self.rotation_residual = rotation_residual
         self.cmf = CrossModalFusion(visual_dim, imu_dim, cmf_dim, cmf_heads, dropout)
         self.cell = LSTMStepCell(self.cmf.out_dim, hidden_size, lstm_layers, dropout)
         head_dim = min(128, hidden_size)
@@ -77,7 +80,17 @@ class Branch(nn.Module):
             nn.Dropout(dropout), nn.Linear(hidden_size, head_dim), nn.LeakyReLU(0.1, inplace=True),
             nn.Linear(head_dim, out_dim),
         )
+        if rotation_residual:  # start exactly at the prior: the correction's rows begin at zero
+            with torch.no_grad():
+                self.head[-1].weight[:3].zero_()
+                self.head[-1].bias[:3].zero_()
 
-    def forward(self, f_v: Tensor, f_inertial: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(self, f_v: Tensor, f_inertial: Tensor, h: Tensor, c: Tensor,
+                rot_prior: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         y, h2, c2 = self.cell(self.cmf(f_v, f_inertial), h, c)
-        return self.head(y), h2, c2
+        out = self.head(y)
+        if self.rotation_residual:
+            if rot_prior is None:
+                raise InputError("this branch corrects the AGE rotation prior: pass rot_prior (B, 3)")
+            out = out + rot_prior if self.out_dim == 3 else torch.cat([out[:, :3] + rot_prior, out[:, 3:]], -1)
+        return out, h2, c2
