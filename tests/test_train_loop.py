@@ -53,7 +53,7 @@ def straight(cfg, sequences, tmp_path_factory):
     return out, train(cfg, out, sequences, progress=False)
 
 
-def test_stages_run_and_log(straight, cfg):
+def test_stages_run_and_log(straight, cfg, sequences):
     out, result = straight
     assert result.finished and result.checkpoint_path.name == "final.pt"
     assert [r["step"] for r in result.history] == [1, 2, 3, 4]
@@ -68,6 +68,10 @@ def test_stages_run_and_log(straight, cfg):
     assert {"model", "model_config", "train_config", "optimizer", "scheduler", "rng", "stage", "epoch", "step",
             "meta"} <= set(ckpt)
     assert ckpt["step"] == 4 and ckpt["meta"]["dataset"] == "synthetic"
+    # the rig travels with the checkpoint, so the export's manifest gets the real R_bc for AGE
+    np.testing.assert_allclose(ckpt["meta"]["T_body_cam"], sequences[0].T_bc, atol=1e-12)
+    assert not np.allclose(ckpt["meta"]["T_body_cam"], np.eye(4))
+    assert ckpt["meta"]["imu_rate_hz"] == pytest.approx(100.0, rel=1e-6)
     assert TrainConfig.from_dict(ckpt["train_config"]) == cfg
 
 
