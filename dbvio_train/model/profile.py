@@ -67,17 +67,26 @@ def profile_step(cfg: ModelConfig, name: str = "", decoder: str | None = None) -
         depth_map = model.depth_encoder(depth) if cfg.use_dgf else None
         f_v = model.visual_fusion(rgb_map, depth_map)
         f_rot, f_trans = model.encode_inertial(imu, phi)
-    flops = {"rgb_encoder": _count(model.rgb_encoder, rgb), "visual_fusion": _count(model.visual_fusion, rgb_map, depth_map),
-             "inertial_raw": _count(model.inertial_raw, imu)}
+    uses_age = cfg.use_age and (decoder == "dual" or model.single_inertial == "age")
+    flops = {"rgb_encoder": _count(model.rgb_encoder, rgb), "visual_fusion": _count(model.visual_fusion, rgb_map, depth_map)}
+    if decoder == "dual" or not uses_age:
+        flops["inertial_raw"] = _count(model.inertial_raw, imu)
     if cfg.use_dgf:
         flops["depth_encoder"] = _count(model.depth_encoder, depth)
-    if cfg.use_age:
+    if uses_age:
         flops["inertial_age"] = _count(model.inertial_age, torch.cat([imu, phi], -1))
+    rot_branch = model.branch_rot if decoder == "dual" else model.branch_single
+    prior = None
+    if rot_branch.rotation_residual:
+        with torch.no_grad():
+            prior = model.rotation_prior(phi)
+        flops["rot_prior"] = _count(model.rotation_prior, phi)
     if decoder == "dual":
-        flops["branch_rot"] = _count(model.branch_rot, f_v, f_rot, *state[:2])
+        flops["branch_rot"] = _count(model.branch_rot, f_v, f_rot, *state[:2], prior)
         flops["branch_trans"] = _count(model.branch_trans, f_v, f_trans, *state[2:])
     else:
-        flops["branch_single"] = _count(model.branch_single, f_v, f_rot, *state)
+        f_single = f_rot if model.single_inertial == "age" else f_trans
+        flops["branch_single"] = _count(model.branch_single, f_v, f_single, *state, prior)
     total = _count(model.step, rgb, depth, imu, phi, state, decoder)
     if total != sum(flops.values()):
         raise RuntimeError(f"per-part FLOPs {sum(flops.values())} do not add up to the step's {total}")

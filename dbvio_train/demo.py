@@ -1,0 +1,309 @@
+"""``dbvio-demo --out DIR [--quick]``: the main job, end to end on the embedded synthetic world.
+
+1. **Data**: synthetic car drives and windows of replayed real KITTI 00 motion (``../shared/data``),
+   rendered RGB + metric depth + EuRoC-grade IMU with a 0.05 m/s^2 accelerometer bias; training
+   and held-out sequences differ in scene (seed) and trajectory (seed / disjoint replay windows).
+   The held-out sequences are written in EuRoC layout to ``DIR/data/``.
+2. **Training** (``configs/demo.toml``): the paper's staged schedule, shortened -- front-end with
+   the single LSTM, then the frozen front-end with the dual LSTMs + AGE, then the "w/o DB"
+   ablation: the single LSTM trained as long on the same frozen front-end.
+3. **Export**: ``DIR/model`` (DB-VIO fp32, with ``DIR/model/int8``) and ``DIR/model_no_db``.
+4. **Runtime**: ``dbvio_runtime`` runs every held-out sequence in a subprocess where importing
+   torch or the training package fails -- the numbers are the deployed odometer's.
+5. **Baseline**: IMU-only dead reckoning of the same noisy IMU, from the true initial pose and
+   velocity.
+6. **Report**: ``DIR/results.json``, ``DIR/report.md`` (table in the paper's format, plots),
+   trajectories (TUM and KITTI) in ``DIR/trajectories``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dbvio_runtime.geometry import se3_inverse, se3_relative, se3_to_rotvec_trans
+
+REPO_CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+METHODS = ("dbvio_fp32", "dbvio_int8", "no_db", "imu_dead_reckoning")
+METHOD_LABELS = {
+    "dbvio_fp32": "DB-VIO (runtime, fp32)",
+    "dbvio_int8": "DB-VIO (runtime, int8)",
+    "no_db": "w/o DB (single LSTM)",
+    "imu_dead_reckoning": "IMU dead reckoning",
+}
+#: a guard the runtime subprocess runs first: any import of torch or the training side fails
+TORCH_FREE_GUARD = (
+    "import sys\n"
+    "for _m in ('torch', 'dbvio_train', 'export', 'onnx'):\n"
+    "    sys.modules[_m] = None\n"
+)
+
+
+@dataclass(frozen=True)
+class DemoPlan:
+    """What the demo generates and how it scores (full and ``--quick``)."""
+
+    config: str
+    height: int
+    width: int
+    train_car: int
+    train_replay: int
+    train_seconds: float
+    test_car: int
+    test_replay: int
+    test_seconds: float
+    lengths_m: tuple[float, ...]
+    acc_bias_m_s2: float = 0.05
+    calibration_pairs: int = 32
+
+
+FULL = DemoPlan("demo.toml", 64, 128, train_car=5, train_replay=5, train_seconds=40.0, test_car=2, test_replay=2,
+                test_seconds=60.0, lengths_m=(100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0))
+QUICK = DemoPlan("demo_quick.toml", 32, 64, train_car=1, train_replay=1, train_seconds=5.0, test_car=1,
+                 test_replay=0, test_seconds=12.0, lengths_m=(10.0, 20.0, 30.0, 40.0), calibration_pairs=4)
+#: replayed KITTI 00 windows: training ones start before this (s), held-out ones after it
+REPLAY_SPLIT_S = 320.0
+
+
+def _noise(seed: int, bias_m_s2: float):
+    from dbvio_train.data.synthetic.imu_synth import ImuNoise
+
+    d = np.random.default_rng(10_000 + seed).normal(size=3)
+    return ImuNoise(acc_bias_init_m_s2=tuple(float(x) for x in d * (bias_m_s2 / np.linalg.norm(d))))
+
+
+def make_datasets(plan: DemoPlan, seed: int = 0, progress: bool = True) -> tuple[list, list]:
+    """Training and held-out synthetic sequences (disjoint scenes, trajectories and replay windows)."""
+    from tqdm import tqdm
+
+    from dbvio_train.data.synthetic import make_sequence
+
+    specs: list[tuple[str, dict[str, Any]]] = []
+    for i in range(plan.train_car):
+        specs.append(("train", dict(preset="car", seed=seed + 1 + i, seconds=plan.train_seconds)))
+    for i in range(plan.train_replay):
+        specs.append(("train", dict(preset="kitti_replay", seed=seed + 101 + i, seconds=plan.train_seconds,
+                                    start_s=5.0 + i * (plan.train_seconds + 5.0))))
+    for i in range(plan.test_car):
+        specs.append(("test", dict(preset="car", seed=seed + 1001 + i, seconds=plan.test_seconds)))
+    for i in range(plan.test_replay):
+        specs.append(("test", dict(preset="kitti_replay", seed=seed + 2001 + i, seconds=plan.test_seconds,
+                                   start_s=REPLAY_SPLIT_S + 5.0 + i * (plan.test_seconds + 2.0))))
+    for split, kw in specs:
+        if kw.get("start_s") is not None and split == "train" and kw["start_s"] + kw["seconds"] > REPLAY_SPLIT_S:
+            raise ValueError(f"training replay window {kw} overlaps the held-out part of KITTI 00")
+    train_seqs, test_seqs = [], []
+    for split, kw in tqdm(specs, desc="data: render", unit="seq", disable=not progress):
+        name = f"{split}_{kw['preset']}_s{kw['seed']}"
+        seq = make_sequence(height=plan.height, width=plan.width, noise=_noise(kw["seed"], plan.acc_bias_m_s2),
+                            name=name, **kw)
+        for i in range(len(seq.times_s)):  # render now (the cache keeps the frames)
+            seq.load_rgb(i)
+        (train_seqs if split == "train" else test_seqs).append(seq)
+    return train_seqs, test_seqs
+
+
+def _calibration(train_seqs: list, cfg, n_pairs: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Pre-processed ``(rgb_pair, depth_pair)`` calibration inputs for int8, from training frames."""
+    from dbvio_runtime.preprocess import preprocess_depth, preprocess_rgb
+
+    out = []
+    rng = np.random.default_rng(0)
+    for _ in range(n_pairs):
+        seq = train_seqs[int(rng.integers(len(train_seqs)))]
+        i = int(rng.integers(len(seq.times_s) - 1))
+        rgb = np.concatenate([preprocess_rgb(seq.load_rgb(j), cfg.height, cfg.width) for j in (i, i + 1)])
+        dep = np.concatenate([preprocess_depth(seq.load_depth(j), cfg.height, cfg.width) for j in (i, i + 1)])
+        out.append((rgb, dep))
+    return out
+
+
+def run_runtime(model_dir: Path, seq_dir: Path, out_tum: Path) -> None:
+    """``dbvio-run`` in a subprocess that cannot import torch or the training code."""
+    code = TORCH_FREE_GUARD + (
+        "from dbvio_runtime.cli import main\n"
+        f"sys.exit(main([{str(model_dir)!r}, {str(seq_dir)!r}, '--out', {str(out_tum)!r}, '--quiet']))\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def _score(T_gt: np.ndarray, T_est: np.ndarray, lengths_m: tuple[float, ...]) -> dict[str, Any]:
+    from dbvio_train.eval.ate_rpe import absolute_trajectory_error
+    from dbvio_train.eval.kitti_metric import kitti_metric
+
+    km = kitti_metric(T_gt, T_est, lengths_m)
+    ate = absolute_trajectory_error(T_gt, T_est, "none")
+    return {"kitti": km, "t_rel_pct": km.t_rel_pct, "r_rel_deg_per_km": km.r_rel_deg_per_km,
+            "ate_rmse_m": ate.rmse_m, "num_segments": km.num_segments}
+
+
+def _dead_reckoning(seq) -> np.ndarray:
+    from dbvio_train.baselines import imu_dead_reckoning, initial_velocity
+
+    T_wb = seq.T_world_cam @ se3_inverse(seq.T_bc)
+    v0 = initial_velocity(seq.times_s[:3], T_wb[:3, :3, 3])
+    return imu_dead_reckoning(seq.imu, seq.times_s, T_wb[0], v0, seq.T_bc)
+
+
+def _write_trajectories(out: Path, name: str, times_s: np.ndarray, T: np.ndarray) -> None:
+    from dbvio_runtime.trajectory_io import write_kitti, write_tum
+
+    out.mkdir(parents=True, exist_ok=True)
+    write_tum(out / f"{name}.tum.txt", times_s, T)
+    write_kitti(out / f"{name}.kitti.txt", T)
+
+
+def _report(out: Path, plan: DemoPlan, results: dict, table: str, plots: dict[str, list[str]], timings: dict,
+            commit: str, argv: list[str]) -> None:
+    lines = [
+        "# dbvio-demo report",
+        "",
+        f"Command: `dbvio-demo {' '.join(argv)}` at commit `{commit or 'unknown'}`.",
+        f"Held-out synthetic sequences ({plan.test_seconds:.0f} s each, 10 Hz camera, 100 Hz IMU with EuRoC "
+        f"ADIS16448 noise and a {plan.acc_bias_m_s2} m/s^2 accelerometer bias). t_rel / r_rel: KITTI devkit "
+        f"protocol over segments {', '.join(f'{x:g}' for x in plan.lengths_m)} m; ATE: RMSE, no alignment.",
+        "",
+        table,
+        "",
+        "DB-VIO and w/o DB rows are the torch-free runtime (`dbvio_runtime.Odometer`) on the exported ONNX graphs; "
+        "w/o DB is the single LSTM trained for as many steps on the same frozen front-end (DGF on, AGE off). "
+        "Dead reckoning integrates the same IMU from the true initial pose and velocity.",
+        "",
+        "Timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()),
+        "",
+    ]
+    for seq, files in plots.items():
+        lines.append(f"## {seq}")
+        lines += [f"![{Path(f).stem}]({f})" for f in files]
+        lines.append("")
+    (out / "report.md").write_text("\n".join(lines))
+
+
+def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool = True,
+             argv: list[str] | None = None) -> dict[str, Any]:
+    """Run the whole demo into ``out``; returns the content of ``results.json``."""
+    import torch
+
+    from dbvio_runtime.trajectory_io import read_tum
+    from dbvio_train.data.synthetic import write_euroc
+    from dbvio_train.eval.plots import plot_error_vs_length, plot_rpe_per_axis, plot_trajectories_top_view
+    from dbvio_train.eval.tables import SequenceScores, results_table_markdown
+    from dbvio_train.train.checkpoint import git_commit
+    from dbvio_train.train.config import load_config
+    from dbvio_train.train.loop import train
+    from export.to_onnx import export_model
+
+    plan = QUICK if quick else FULL
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
+
+    # 1. data
+    train_seqs, test_seqs = make_datasets(plan, seed, progress)
+    for seq in test_seqs:
+        write_euroc(seq, out / "data" / seq.name)
+    timings["data"] = time.perf_counter() - t0
+
+    # 2. training (staged)
+    t = time.perf_counter()
+    cfg = load_config(REPO_CONFIGS / plan.config)
+    result = train(cfg, out / "train", train_sequences=train_seqs, progress=progress)
+    model = result.model.eval()
+    timings["train"] = time.perf_counter() - t
+
+    # 3. export
+    t = time.perf_counter()
+    commit = git_commit() or ""
+    meta = {"dataset": "dbvio-demo synthetic (car + KITTI 00 replay)", "commit": commit,
+            "train_sequences": [s.name for s in train_seqs], "T_body_cam": train_seqs[0].T_bc.tolist(),
+            "imu_rate_hz": 100.0, "checkpoint": str(result.checkpoint_path)}
+    calib = _calibration(train_seqs, model.cfg, plan.calibration_pairs)
+    export_model(model, out / "model", meta=meta, int8=True, calibration=calib, decoder="dual")
+    export_model(model, out / "model_no_db", meta={**meta, "ablation": "no_db"}, decoder="single")
+    timings["export"] = time.perf_counter() - t
+
+    # 4. runtime (torch-free subprocesses) + 5. baseline, scored
+    t = time.perf_counter()
+    model_dirs = {"dbvio_fp32": out / "model", "dbvio_int8": out / "model" / "int8", "no_db": out / "model_no_db"}
+    traj_dir = out / "trajectories"
+    plots_dir = out / "plots"
+    scores: dict[str, dict[str, dict[str, Any]]] = {m: {} for m in METHODS}
+    plots: dict[str, list[str]] = {}
+    for seq in test_seqs:
+        T_gt = seq.T_world_cam
+        ests: dict[str, np.ndarray] = {}
+        for method, mdir in model_dirs.items():
+            tum = traj_dir / method / f"{seq.name}.runtime.tum.txt"
+            tum.parent.mkdir(parents=True, exist_ok=True)
+            run_runtime(mdir, out / "data" / seq.name, tum)
+            data = read_tum(tum)
+            if len(data.T_world_cam) != len(T_gt):
+                raise RuntimeError(f"{method} on {seq.name}: runtime gave {len(data.T_world_cam)} poses for "
+                                   f"{len(T_gt)} frames")
+            ests[method] = T_gt[0] @ data.T_world_cam  # the runtime starts at identity: express in GT's world
+        ests["imu_dead_reckoning"] = _dead_reckoning(seq)
+        _write_trajectories(traj_dir / "ground_truth", seq.name, seq.times_s, T_gt)
+        for method, T in ests.items():
+            _write_trajectories(traj_dir / method, seq.name, seq.times_s, T)
+            scores[method][seq.name] = _score(T_gt, T, plan.lengths_m)
+        files = [
+            plot_trajectories_top_view(plots_dir / f"{seq.name}_top_view.png", T_gt,
+                                       {METHOD_LABELS[m]: T for m, T in ests.items()}, title=seq.name),
+            plot_error_vs_length(plots_dir / f"{seq.name}_error_vs_length.png",
+                                 {METHOD_LABELS[m]: scores[m][seq.name]["kitti"] for m in METHODS}, title=seq.name),
+        ]
+        d_gt = se3_relative(T_gt[:-1], T_gt[1:])
+        d_est = se3_relative(ests["dbvio_fp32"][:-1], ests["dbvio_fp32"][1:])
+        err = se3_to_rotvec_trans(se3_relative(d_gt, d_est))
+        files.append(plot_rpe_per_axis(plots_dir / f"{seq.name}_rpe_per_axis.png", seq.times_s[1:], err[:, :3],
+                                       err[:, 3:], title=f"{seq.name}: DB-VIO fp32 per-frame error"))
+        plots[seq.name] = [str(Path(f).relative_to(out)) for f in files]
+    timings["runtime_eval"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - t0
+
+    # 6. report
+    table = results_table_markdown({
+        METHOD_LABELS[m]: {s: SequenceScores(v["t_rel_pct"], v["r_rel_deg_per_km"], v["ate_rmse_m"])
+                           for s, v in per.items()} for m, per in scores.items()})
+    results: dict[str, Any] = {"plan": asdict(plan), "commit": commit, "timings_s": timings,
+                               "held_out_sequences": [s.name for s in test_seqs]}
+    for m, per in scores.items():
+        results[m] = {
+            "t_rel_pct": float(np.mean([v["t_rel_pct"] for v in per.values()])),
+            "r_rel_deg_per_km": float(np.mean([v["r_rel_deg_per_km"] for v in per.values()])),
+            "ate_rmse_m": float(np.mean([v["ate_rmse_m"] for v in per.values()])),
+            "per_sequence": {s: {k: v[k] for k in ("t_rel_pct", "r_rel_deg_per_km", "ate_rmse_m", "num_segments")}
+                             for s, v in per.items()},
+        }
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    _report(out, plan, results, table, plots, timings, commit, argv or [])
+    if progress:
+        print(table)
+        print(f"results: {out / 'results.json'}  report: {out / 'report.md'}  ({timings['total']:.0f} s)")
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ap = argparse.ArgumentParser(prog="dbvio-demo", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", required=True, help="output folder (data, model, trajectories, plots, report)")
+    ap.add_argument("--quick", action="store_true", help="the CI-sized run (tiny data and model, a few steps)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--quiet", action="store_true", help="no progress bars / table on stdout")
+    args = ap.parse_args(argv)
+    run_demo(args.out, quick=args.quick, seed=args.seed, progress=not args.quiet, argv=argv)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
