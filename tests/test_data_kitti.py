@@ -299,11 +299,33 @@ def test_window_dataset_over_kitti(tmp_path, kitti00):
     from dbvio_train.data.windows import VioWindowDataset
 
     seq, _ = _load(write_fixture(tmp_path, *kitti00))
-    ds = VioWindowDataset([seq], seq_len=4, k=10, height=8, width=16)
+    assert not seq.has_depth
+    with pytest.raises(InputError, match="has no depth"):  # never train a DGF model on zeros
+        VioWindowDataset([seq], seq_len=4, k=10, height=8, width=16)
+    ds = VioWindowDataset([seq], seq_len=4, k=10, height=8, width=16, use_depth=False)
     assert len(ds) == (N_FRAMES - 4) // 3 + 1
     item = ds[1]
     assert item["rgb"].shape == (4, 3, 8, 16) and item["imu"].shape == (3, 11, 6)
-    assert torch.all(item["depth"] == 0)  # KITTI has no depth
+    assert torch.all(item["depth"] == 0)
     np.testing.assert_allclose(item["imu"].numpy(), seq.imu_windows(10)[3:6, :, 1:7], atol=1e-5)
     np.testing.assert_allclose(item["rel_pose"].numpy(), seq.relative_pose_labels()[3:6], atol=1e-6)
     np.testing.assert_allclose(item["phi"].numpy(), seq.age_phi(10)[3:6], atol=1e-5)
+
+
+def test_precomputed_depth_maps_are_loaded_per_frame(tmp_path, kitti00):
+    paths = write_fixture(tmp_path, *kitti00)
+    seq_dir = Path(paths["odometry"]) / "sequences" / "00"
+    (seq_dir / "depth_2").mkdir()
+    images = sorted((seq_dir / "image_2").glob("*.png"))
+    for i, f in enumerate(images):
+        if i % 2:
+            np.save(seq_dir / "depth_2" / f"{f.stem}.npy", np.full((8, 16), 1.0 + i, np.float32))
+        else:  # 16-bit millimetres
+            cv2.imwrite(str(seq_dir / "depth_2" / f"{f.stem}.png"), np.full((8, 16), 1000 * (1 + i), np.uint16))
+    seq, _ = _load(paths)
+    assert seq.has_depth
+    for i in (0, 1, 5):
+        np.testing.assert_allclose(seq.load_depth(i), 1.0 + i, rtol=1e-6)
+    (seq_dir / "depth_2" / f"{images[3].stem}.npy").unlink()
+    with pytest.raises(DataFormatError, match=images[3].name):
+        _load(paths)

@@ -20,7 +20,7 @@ import yaml
 from dbvio_runtime.errors import DataFormatError
 from dbvio_runtime.geometry import quat_wxyz_to_matrix, se3_from_rt, se3_inverse, so3_exp, so3_log
 
-from .formats import parse_floats, parse_ns, read_rows, require_dir, require_file
+from .formats import parse_floats, parse_ns, read_depth_file, read_rows, require_dir, require_file
 from .sequence import Sequence
 
 #: frames between two GT samples further apart than this are not interpolated (s)
@@ -76,23 +76,6 @@ def _imread_rgb(path: Path) -> np.ndarray:
     if img.ndim == 2:
         return np.repeat(img[:, :, None], 3, axis=2)
     return np.ascontiguousarray(img[:, :, 2::-1]) if img.shape[2] >= 3 else np.repeat(img[:, :, :1], 3, axis=2)
-
-
-def _read_depth(path: Path) -> np.ndarray:
-    if not path.is_file():
-        raise DataFormatError("missing depth file", path)
-    if path.suffix == ".npy":
-        try:
-            d = np.load(path)
-        except (ValueError, OSError) as e:
-            raise DataFormatError(f"cannot read depth .npy: {e}", path) from None
-        return np.asarray(d, dtype=np.float32)
-    import cv2
-
-    d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if d is None or d.dtype != np.uint16:
-        raise DataFormatError("depth PNG must be 16-bit millimetres", path)
-    return d.astype(np.float32) * np.float32(1e-3)
 
 
 def load_euroc(seq_dir: str | Path, name: str | None = None, cache_images: bool = False) -> Sequence:
@@ -165,7 +148,7 @@ def load_euroc(seq_dir: str | Path, name: str | None = None, cache_images: bool 
         if missing:
             raise DataFormatError(f"no depth for frame timestamp {missing[0]} ns ({len(missing)} frames)", dep / "data.csv")
         depth_files = [by_ts[int(t)] for t in t_frames]
-        depth_loader = lambda i: _read_depth(depth_files[i])  # noqa: E731
+        depth_loader = lambda i: read_depth_file(depth_files[i])  # noqa: E731
 
     seq = Sequence(
         name=name or root.name,

@@ -95,3 +95,21 @@ def check_increasing(path: Path, t: NDArray, lines: list[int]) -> None:
     if bad.size:
         i = int(bad[0]) + 1
         raise DataFormatError(f"timestamps not strictly increasing ({t[i]} after {t[i - 1]})", path, lines[i])
+
+
+def read_depth_file(path: Path) -> np.ndarray:
+    """A depth map file: ``.npy`` float32 metres, or 16-bit ``.png`` millimetres (EuRoC depth0, KITTI depth_2)."""
+    if not path.is_file():
+        raise DataFormatError("missing depth file", path)
+    if path.suffix == ".npy":
+        try:
+            d = np.load(path)
+        except (ValueError, OSError) as e:
+            raise DataFormatError(f"cannot read depth .npy: {e}", path) from None
+        return np.asarray(d, dtype=np.float32)
+    import cv2
+
+    d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if d is None or d.dtype != np.uint16:
+        raise DataFormatError("depth PNG must be 16-bit millimetres", path)
+    return d.astype(np.float32) * np.float32(1e-3)

@@ -59,7 +59,7 @@ from dbvio_runtime.errors import DataFormatError, InputError
 from dbvio_runtime.geometry import se3_from_rt, se3_inverse
 
 from .euroc import _imread_rgb
-from .formats import check_increasing, parse_floats, read_rows, require_dir, require_file
+from .formats import check_increasing, parse_floats, read_depth_file, read_rows, require_dir, require_file
 from .sequence import Sequence
 
 #: odometry sequence -> (raw date, drive number, first raw frame, last raw frame); 03: no raw data
@@ -289,6 +289,21 @@ def _resample(t_s: NDArray, vals: NDArray, t_lo: float, t_hi: float, rate_hz: fl
     return out
 
 
+def _depth_files(seq_dir: Path, frame_files: list[Path]) -> list[Path] | None:
+    """Optional precomputed monocular depth (the paper's Metric3D maps): ``sequences/XX/depth_2/<stem>``
+    ``.npy`` (float32 m) or ``.png`` (16-bit mm), one per image; ``None`` when the folder is absent."""
+    d = seq_dir / "depth_2"
+    if not d.is_dir():
+        return None
+    out = []
+    for f in frame_files:
+        cands = [d / (f.stem + ext) for ext in (".npy", ".png") if (d / (f.stem + ext)).is_file()]
+        if not cands:
+            raise DataFormatError(f"no depth map for image {f.name} (expected {f.stem}.npy or .png)", d)
+        out.append(cands[0])
+    return out
+
+
 def load_kitti(
     odometry_root: str | Path,
     seq_id: str | int,
@@ -368,6 +383,7 @@ def load_kitti(
     t_hi = min(t_imu[-1], times[-1] + IMU_MARGIN_S)
     imu = _resample(t_imu, oxts_vals, t_lo, t_hi, float(imu_rate_hz))
 
+    depth_files = _depth_files(seq_dir, frame_files)
     seq = Sequence(
         name=name or f"kitti_{sid}",
         times_s=times,
@@ -377,7 +393,7 @@ def load_kitti(
         K=K,
         image_size=first.shape[:2],
         rgb_loader=lambda i: _imread_rgb(frame_files[i]),
-        depth_loader=None,
+        depth_loader=None if depth_files is None else (lambda i: read_depth_file(depth_files[i])),
         gt_world_gravity_aligned=False,
         cache_images=cache_images,
     )

@@ -9,7 +9,7 @@ exactly as the streaming runtime carries the attitude -- never restarted per win
 Each item is a dict of float32 tensors (L = ``seq_len`` frames, L-1 pairs):
 
 * ``rgb``      ``(L, 3, H, W)``  ``x / 255 - 0.5`` (``dbvio_runtime.preprocess.preprocess_rgb``)
-* ``depth``    ``(L, 1, H, W)``  normalised inverse depth (``preprocess_depth``); zeros without depth
+* ``depth``    ``(L, 1, H, W)``  normalised inverse depth (``preprocess_depth``); zeros when ``use_depth=False``
 * ``imu``      ``(L-1, k+1, 6)`` ``[gyro rad/s, acc m/s^2]`` per pair (time column dropped)
 * ``phi``      ``(L-1, k+1, 3)`` AGE camera attitude logs
 * ``rel_pose`` ``(L-1, 6)``      ``[rotvec, trans]`` of ``inv(T_{t-1}) T_t``
@@ -102,7 +102,12 @@ class VioWindowDataset(Dataset):
         n = len(seq)
         rgb = np.empty((n, 3, self.height, self.width), dtype=np.uint8)
         depth = None
-        if self.use_depth and seq.has_depth:
+        if self.use_depth and not seq.has_depth:
+            raise InputError(
+                f"sequence {seq.name!r} has no depth but use_depth=True (a DGF model would train on zeros): "
+                "provide depth maps (EuRoC mav0/depth0, KITTI sequences/XX/depth_2) or use use_dgf=false"
+            )
+        if self.use_depth:
             depth = np.empty((n, 1, self.height, self.width), dtype=np.float32)
         for i in range(n):
             rgb[i] = _u8_from_preprocessed(preprocess_rgb(seq.load_rgb(i), self.height, self.width))

@@ -1,0 +1,38 @@
+"""The main job, reduced: ``dbvio-demo --quick`` runs end to end and leaves every artefact."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+
+@pytest.mark.slow
+def test_quick_demo_end_to_end(tmp_path):
+    from dbvio_runtime import Odometer
+    from dbvio_train.demo import METHODS, main
+
+    out = tmp_path / "demo"
+    assert main(["--out", str(out), "--quick", "--quiet"]) == 0
+
+    results = json.loads((out / "results.json").read_text())
+    for method in METHODS:
+        for key in ("t_rel_pct", "r_rel_deg_per_km", "ate_rmse_m"):
+            assert math.isfinite(results[method][key]), (method, key)
+    report = (out / "report.md").read_text()
+    assert "| DB-VIO (runtime, fp32) |" in report and "IMU dead reckoning" in report
+    for seq in results["held_out_sequences"]:
+        assert (out / "data" / seq / "mav0" / "cam0" / "data.csv").is_file()
+        for method in METHODS + ("ground_truth",):
+            assert (out / "trajectories" / method / f"{seq}.tum.txt").is_file()
+            assert (out / "trajectories" / method / f"{seq}.kitti.txt").is_file()
+        for kind in ("top_view", "error_vs_length", "rpe_per_axis"):
+            png = out / "plots" / f"{seq}_{kind}.png"
+            assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+            assert f"plots/{seq}_{kind}.png" in report
+    # the exported folders are what the runtime loads
+    for d in ("model", "model/int8", "model_no_db"):
+        odo = Odometer.from_dir(out / d)
+        assert odo.manifest.precision == ("int8" if d.endswith("int8") else "fp32")
+    assert (out / "train" / "checkpoints" / "final.pt").is_file()
