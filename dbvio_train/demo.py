@@ -65,7 +65,7 @@ class DemoPlan:
     calibration_pairs: int = 32
 
 
-FULL = DemoPlan("demo.toml", 64, 128, train_car=5, train_replay=5, train_seconds=40.0, test_car=2, test_replay=2,
+FULL = DemoPlan("demo.toml", 64, 128, train_car=7, train_replay=7, train_seconds=30.0, test_car=2, test_replay=2,
                 test_seconds=60.0, lengths_m=(100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0))
 QUICK = DemoPlan("demo_quick.toml", 32, 64, train_car=1, train_replay=1, train_seconds=5.0, test_car=1,
                  test_replay=0, test_seconds=12.0, lengths_m=(10.0, 20.0, 30.0, 40.0), calibration_pairs=4)
