@@ -15,3 +15,19 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"reference data folder {SHARED_DATA} is absent (expected ../shared/data beside the repo)")
     return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def runtime_wheel(tmp_path_factory) -> Path:
+    """The dbvio-runtime wheel, built once per session."""
+    from torchfree_venv import build_runtime_wheel
+
+    return build_runtime_wheel(tmp_path_factory.mktemp("wheel"))
+
+
+@pytest.fixture(scope="session")
+def runtime_venv(tmp_path_factory, runtime_wheel) -> tuple[Path, Path]:
+    """``(python, site_packages)`` of a venv with the runtime wheel and its dependencies, without torch."""
+    from torchfree_venv import make_runtime_venv
+
+    return make_runtime_venv(tmp_path_factory.mktemp("runtime_venv"), runtime_wheel)

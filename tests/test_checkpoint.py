@@ -156,3 +156,20 @@ def test_sigkill_during_checkpoint_write_keeps_the_previous_one_and_resume_conti
     assert [r["step"] for r in resumed.history] == [1, 2, 3, 4]
     np.testing.assert_allclose([r["loss"] for r in resumed.history], [r["loss"] for r in reference.history],
                                rtol=1e-6)
+
+
+def test_git_commit_marks_a_dirty_tree(tmp_path):
+    import subprocess
+
+    from dbvio_train.train.checkpoint import git_commit
+
+    assert git_commit(tmp_path) is None  # not a checkout
+    run = lambda *a: subprocess.run(["git", *a], cwd=tmp_path, check=True, capture_output=True)  # noqa: E731
+    run("init", "-q")
+    (tmp_path / "f.txt").write_text("a")
+    run("add", "f.txt")
+    run("-c", "user.email=t@t", "-c", "user.name=t", "commit", "-qm", "x")
+    clean = git_commit(tmp_path)
+    assert clean is not None and len(clean) == 40
+    (tmp_path / "f.txt").write_text("b")
+    assert git_commit(tmp_path) == clean + "-dirty"

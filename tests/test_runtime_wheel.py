@@ -1,11 +1,5 @@
-"""The torch-free guarantee: the dbvio-runtime wheel installs and imports without torch.
-
-The wheel is built from packaging/dbvio-runtime, installed with ``--no-deps`` into a fresh
-venv that does not see this environment's site-packages; its three declared dependencies
-(and their own dependency closure, read from their metadata -- the set ``pip install
-dbvio-runtime`` would bring) are made visible through a ``.pth`` file of links.  torch is not
-in that closure, so an accidental ``import torch`` in the runtime fails loudly there.
-"""
+"""The torch-free guarantee: the dbvio-runtime wheel installs and imports without torch
+(see :mod:`torchfree_venv` for how the venv is made)."""
 
 from __future__ import annotations
 
@@ -13,56 +7,12 @@ import json
 import os
 import subprocess
 import sys
-import venv
 import zipfile
-from importlib import metadata
-from pathlib import Path
 
 import pytest
 from packaging.requirements import Requirement
 
-REPO = Path(__file__).resolve().parents[1]
-RUNTIME_DEPS = {"onnxruntime", "numpy", "opencv-python-headless"}
-
-
-def _dependency_closure(names: set[str]) -> set[str]:
-    seen: set[str] = set()
-    todo = list(names)
-    while todo:
-        dist = metadata.distribution(todo.pop())
-        key = dist.metadata["Name"].lower()
-        if key in seen:
-            continue
-        seen.add(key)
-        for spec in dist.requires or []:
-            req = Requirement(spec)
-            if req.marker is None or req.marker.evaluate({"extra": ""}):
-                todo.append(req.name)
-    return seen
-
-
-def _top_level_paths(dist_name: str) -> set[Path]:
-    """Files/folders a distribution puts at the top of site-packages (packages, .libs, dist-info)."""
-    dist = metadata.distribution(dist_name)
-    tops = set()
-    for f in dist.files or []:
-        part = f.parts[0]
-        if part.endswith(".pth") or part == ".." or part == "__pycache__":
-            continue
-        tops.add(Path(dist.locate_file(part)))
-    return {p for p in tops if p.exists()}
-
-
-@pytest.fixture(scope="module")
-def runtime_wheel(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("wheel")
-    subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(out),
-         str(REPO / "packaging" / "dbvio-runtime")],
-        check=True,
-    )
-    (wheel,) = out.glob("dbvio_runtime-*.whl")
-    return wheel
+from torchfree_venv import RUNTIME_DEPS, dependency_closure
 
 
 def test_wheel_metadata_requires_only_the_three_runtime_dependencies(runtime_wheel):
@@ -80,22 +30,9 @@ def test_wheel_metadata_requires_only_the_three_runtime_dependencies(runtime_whe
 
 
 @pytest.mark.slow
-def test_runtime_imports_in_a_venv_without_torch(runtime_wheel, tmp_path):
-    env_dir = tmp_path / "venv"
-    venv.EnvBuilder(with_pip=False, system_site_packages=False).create(env_dir)
-    py = env_dir / "bin" / "python"
-    site = Path(subprocess.check_output([py, "-c", "import site; print(site.getsitepackages()[0])"], text=True).strip())
-
-    closure = _dependency_closure(RUNTIME_DEPS)
-    assert "torch" not in closure
-    links = tmp_path / "deps"
-    links.mkdir()
-    for name in closure:
-        for p in _top_level_paths(name):
-            (links / p.name).symlink_to(p)
-    (site / "runtime_deps.pth").write_text(str(links) + "\n")
-    with zipfile.ZipFile(runtime_wheel) as zf:  # what `pip install --no-deps wheel` does for a pure wheel
-        zf.extractall(site)
+def test_runtime_imports_in_a_venv_without_torch(runtime_venv, tmp_path):
+    assert "torch" not in dependency_closure(RUNTIME_DEPS)
+    py, site = runtime_venv
 
     probe = r"""
 import json, sys, time

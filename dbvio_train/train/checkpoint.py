@@ -74,15 +74,21 @@ def restore_rng_state(state: dict[str, Any]) -> None:
 
 
 def git_commit(repo_dir: str | Path | None = None) -> str | None:
-    """The current git commit of the source tree, or None outside a git checkout."""
+    """The current git commit of the source tree (``<sha>-dirty`` when tracked files have uncommitted
+    changes, so a recorded result never claims a commit it was not produced by), or None outside git."""
     repo_dir = Path(repo_dir) if repo_dir is not None else Path(__file__).resolve().parents[2]
     try:
         out = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=repo_dir, capture_output=True, text=True, timeout=5, check=True
         )
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=repo_dir, capture_output=True, text=True,
+            timeout=5, check=True,
+        ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return None
-    return out.stdout.strip() or None
+    sha = out.stdout.strip()
+    return (sha + "-dirty" if dirty else sha) or None
 
 
 def _write_payload(f: io.BufferedWriter, data: bytes) -> None:
