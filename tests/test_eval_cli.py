@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,8 +21,9 @@ from dbvio_train.eval.plots import (
     top_view_axes,
 )
 from dbvio_train.eval.tables import SequenceScores, results_table_markdown, scores_from_metric
+from conftest import SHARED_DATA
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = SHARED_DATA  # ../shared/data beside the repo (tests/conftest.py)
 pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason=f"real data folder {DATA} is absent")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
