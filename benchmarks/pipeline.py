@@ -17,7 +17,7 @@ import numpy as np
 
 from dbvio_runtime.imu import AttitudeIntegrator, resample_imu
 from dbvio_runtime.manifest import Manifest
-from dbvio_runtime.odometer import Odometer, OdometerOptions
+from dbvio_runtime.odometer import Odometer, OdometerOptions, load_sessions
 from dbvio_runtime.preprocess import preprocess_depth, preprocess_rgb
 from dbvio_runtime.sessions import GraphSession
 
@@ -26,7 +26,6 @@ from .workload import SyntheticStream
 
 
 #: the graphs that carry ~all FLOPs (conv encoders, fusion); the rest are tiny
-BIG_GRAPHS = ("rgb_encoder", "depth_encoder", "visual_fusion")
 
 
 class TimedSession:
@@ -59,18 +58,13 @@ class TimedOdometer:
     step_times_s: list[float] = field(default_factory=list)
 
     @classmethod
-    def load(cls, model_dir: str | Path, threads: int | None = 2, seed: int = 0,
-             small_graph_threads: int | None = None) -> "TimedOdometer":
-        """``small_graph_threads`` (default ``threads``): intra-op threads of every graph but the
-        conv encoders and fusion -- a session policy under test (tiny graphs gain nothing from
-        a second thread, and lose a lot when the cores are shared)."""
+    def load(cls, model_dir: str | Path, threads: int | None = 2, seed: int = 0) -> "TimedOdometer":
+        """The shipped session policy (``Odometer.from_dir``'s ``load_sessions``), each session timed."""
         t0 = time.perf_counter()
         manifest = Manifest.load(model_dir, verify=False)
-        small = threads if small_graph_threads is None else small_graph_threads
-        sessions = {g.name: TimedSession(GraphSession(g, manifest.read_verified(g),
-                                                      threads=threads if g.name in BIG_GRAPHS else small))
-                    for g in manifest.graphs}
-        odo = Odometer(manifest, sessions, OdometerOptions(threads=threads, keep_trajectory=False))
+        opts = OdometerOptions(threads=threads, keep_trajectory=False)
+        sessions = {name: TimedSession(s) for name, s in load_sessions(manifest, opts).items()}
+        odo = Odometer(manifest, sessions, opts)
         load_s = time.perf_counter() - t0
         stream = SyntheticStream(manifest.input_height, manifest.input_width, seed=seed,
                                  imu_per_frame=max(1, manifest.imu_samples - 1))

@@ -95,12 +95,11 @@ def bench_config(name: str, args: argparse.Namespace, peak_gflops: float) -> dic
     prof = profile_step(model.cfg, name)
     fp = TimedOdometer.load(model_dir, threads=args.threads)
     q8 = TimedOdometer.load(model_dir / "int8", threads=args.threads)
-    q8s = TimedOdometer.load(model_dir / "int8", threads=args.threads, small_graph_threads=1)
-    start = {"ort_fp32": fp.start(), "ort_int8": q8.start(), "ort_int8_small1": q8s.start()}
+    start = {"ort_fp32": fp.start(), "ort_int8": q8.start()}
     fns = {"torch_eager": step_fn(model), "torch_bf16": step_fn(model, bf16=True), "ort_fp32": fp.step,
-           "ort_int8": q8.step, "ort_int8_small1": q8s.step}
+           "ort_int8": q8.step}
     timings = interleaved(fns, args.repeats, block=args.block)
-    bd = {"ort_fp32": fp.breakdown(), "ort_int8": q8.breakdown(), "ort_int8_small1": q8s.breakdown()}
+    bd = {"ort_fp32": fp.breakdown(), "ort_int8": q8.breakdown()}
     pre = {k: v.to_dict() for k, v in time_preprocessing(model_dir, repeats=args.repeats).items()}
 
     flops = prof.flops_step
@@ -138,7 +137,6 @@ def bench_config(name: str, args: argparse.Namespace, peak_gflops: float) -> dic
             "encoders_fraction_of_peak": round(enc_flops / (enc_ms * 1e-3) / 1e9 / peak_gflops, 3) if enc_ms else None,
         },
         "int8_hz": round(1e3 / med["ort_int8"], 2),
-        "ort_int8_small1_ms": round(med["ort_int8_small1"], 3),
         "timings": {k: t.to_dict() for k, t in timings.items()},
         "breakdown": bd, "preprocessing_direct": pre, "graph_efficiency": graph_eff,
         "warmup": {**start, "torch_eager_first_ms": timings["torch_eager"].first_ms,
@@ -171,8 +169,7 @@ def render_markdown(doc: dict[str, Any]) -> str:
                f"{imp['dbvio_runtime']['torch_loaded']}, onnxruntime loaded: {imp['dbvio_runtime']['onnxruntime_loaded']}); "
                f"`import dbvio_runtime.odometer` + sessions {imp['dbvio_runtime.sessions']['import_ms']:.1f} ms\n")
     head = ["config", "GFLOP/step", "torch eager", "torch bf16", "ORT fp32", "ORT int8", "floor", "glue",
-            "eager/ORT fp32", "int8/bf16", "int8 Hz", "enc. % peak", "peak RSS", "RSS drift",
-            "ORT int8, small graphs 1 thread"]
+            "eager/ORT fp32", "int8/bf16", "int8 Hz", "enc. % peak", "peak RSS", "RSS drift"]
     rows = []
     for c in doc["configs"].values():
         r = c["ratios"]
@@ -181,8 +178,7 @@ def render_markdown(doc: dict[str, Any]) -> str:
                      f"{c['glue_ms']:.2f} ({100 * c['glue_fraction']:.1f} %)", f"{r['eager_over_ort_fp32']:.2f}x",
                      f"{r['int8_over_bf16']:.2f}", f"{c['int8_hz']:.1f}",
                      "-" if r["encoders_fraction_of_peak"] is None else f"{100 * r['encoders_fraction_of_peak']:.0f} %",
-                     f"{c['rss_mb']:.0f} MB", f"{c['rss_drift_mb']:.2f} MB / {c['soak']['steps']}",
-                     f"{c['ort_int8_small1_ms']:.1f}"])
+                     f"{c['rss_mb']:.0f} MB", f"{c['rss_drift_mb']:.2f} MB / {c['soak']['steps']}"])
     out.append("## Full step (ms, medians; ORT = `Odometer.step` incl. pre-processing)\n")
     out.append(_md_table(rows, head) + "\n")
     for c in doc["configs"].values():

@@ -65,12 +65,36 @@ from .manifest import Manifest
 from .preprocess import check_depth_map, preprocess_depth, preprocess_rgb
 
 
+#: the graphs that carry the step's FLOPs; every other graph is small (see OdometerOptions)
+CONV_GRAPHS = ("rgb_encoder", "depth_encoder", "visual_fusion")
+
+
+def load_sessions(manifest: Manifest, opts: "OdometerOptions") -> dict[str, Any]:
+    """One sha256-verified, I/O-checked session per graph, with the options' thread policy."""
+    from .sessions import GraphSession
+
+    sessions = {}
+    for g in manifest.graphs:
+        small = g.name not in CONV_GRAPHS and opts.small_graph_threads is not None
+        threads = opts.small_graph_threads if small else opts.threads
+        sessions[g.name] = GraphSession(g, manifest.read_verified(g), providers=opts.providers, threads=threads,
+                                        spin=opts.spin)
+    return sessions
+
+
 @dataclass(frozen=True)
 class OdometerOptions:
     """Runtime configuration (never changed by a call)."""
 
-    #: intra-op threads per session (None: onnxruntime's default)
+    #: intra-op threads of the conv graphs (encoders, visual fusion; None: onnxruntime's default)
     threads: int | None = None
+    #: intra-op threads of the small graphs (inertial encoders, decoder branches; None: ``threads``):
+    #: they gain nothing from a second thread, and every graph has its own pool, which on a
+    #: 2-core CPU contends with the next graph's (benchmarks/run.py measures it)
+    small_graph_threads: int | None = 1
+    #: let idle onnxruntime workers busy-wait after their graph (see sessions.session_options);
+    #: off by default: on 2 cores it cut the paper-size int8 step from ~165-197 ms to ~56-71 ms
+    spin: bool = False
     #: onnxruntime execution providers (None: CPU)
     providers: tuple[str, ...] | None = None
     #: the largest frame interval accepted (s); longer gaps raise TimestampError
@@ -89,6 +113,10 @@ class OdometerOptions:
     keep_trajectory: bool = True
 
     def __post_init__(self) -> None:
+        for name in ("threads", "small_graph_threads"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+                raise InputError(f"OdometerOptions.{name} must be a positive int or None, got {v!r}")
         for name in ("max_gap_s", "max_imu_gap_s", "max_abs_gyro_rad_s", "max_abs_acc_m_s2"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v < float("inf")):
@@ -175,8 +203,6 @@ class Odometer:
         ``providers`` / ``threads`` override the options' fields; ``depth_source`` (e.g. an
         :class:`~dbvio_runtime.depth.OnnxDepthSource`) supplies depth when step gets none.
         """
-        from .sessions import GraphSession
-
         opts = options or OdometerOptions()
         if providers is not None or threads is not None:
             from dataclasses import replace
@@ -184,11 +210,7 @@ class Odometer:
             opts = replace(opts, providers=tuple(providers) if providers is not None else opts.providers,
                            threads=threads if threads is not None else opts.threads)
         manifest = Manifest.load(model_dir, verify=False)
-        sessions = {}
-        for g in manifest.graphs:
-            data = manifest.read_verified(g)
-            sessions[g.name] = GraphSession(g, data, providers=opts.providers, threads=opts.threads)
-        return cls(manifest, sessions, opts, depth_source)
+        return cls(manifest, load_sessions(manifest, opts), opts, depth_source)
 
     @property
     def initialised(self) -> bool:

@@ -27,8 +27,13 @@ def _ort() -> Any:
     return onnxruntime
 
 
-def session_options(threads: int | None = None) -> Any:
-    """ORT_ENABLE_ALL; ``threads`` caps intra-op threads (inter-op 1: the graphs are sequential)."""
+def session_options(threads: int | None = None, spin: bool = True) -> Any:
+    """ORT_ENABLE_ALL; ``threads`` caps intra-op threads (inter-op 1: the graphs are sequential).
+
+    ``spin=False`` stops the session's idle worker threads from busy-waiting: every graph has
+    its own pool, and on a 2-core CPU a pool spinning after its graph finished steals the
+    cores the next graph needs.
+    """
     ort = _ort()
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
@@ -38,6 +43,8 @@ def session_options(threads: int | None = None) -> Any:
             raise ValueError(f"threads must be a positive int or None, got {threads!r}")
         so.intra_op_num_threads = threads
         so.inter_op_num_threads = 1
+    if not spin:
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return so
 
 
@@ -45,12 +52,12 @@ class GraphSession:
     """One ONNX graph: ``run(feeds) -> {output name: array}`` with the manifest's names."""
 
     def __init__(self, spec: GraphSpec, model_bytes: bytes, providers: Sequence[str] | None = None,
-                 threads: int | None = None):
+                 threads: int | None = None, spin: bool = True):
         ort = _ort()
         self.spec = spec
         try:
             self.session = ort.InferenceSession(
-                model_bytes, sess_options=session_options(threads),
+                model_bytes, sess_options=session_options(threads, spin),
                 providers=list(providers) if providers else list(DEFAULT_PROVIDERS),
             )
         except Exception as e:  # onnxruntime raises its own (Fail, InvalidGraph, ...) for bad files

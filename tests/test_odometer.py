@@ -9,7 +9,7 @@ import pytest
 
 pytest.importorskip("torch")
 
-from dbvio_runtime import Odometer, StepResult  # noqa: E402
+from dbvio_runtime import InputError, Odometer, OdometerOptions, StepResult  # noqa: E402
 from dbvio_runtime.geometry import accumulate_poses, se3_exp_rt, se3_to_rotvec_trans  # noqa: E402
 from dbvio_runtime.imu import gravity_alignment  # noqa: E402
 from runtime_streams import R_BC, exported_tiny, make_stream, run_odometer, torch_reference_poses  # noqa: E402
@@ -122,3 +122,18 @@ def test_trajectory_files_round_trip(full, tmp_path):
     np.testing.assert_allclose(tum.times_s, times, atol=1e-9)
     np.testing.assert_allclose(tum.T_world_cam, poses, atol=1e-6)
     np.testing.assert_allclose(read_kitti(tmp_path / "k.txt").T_world_cam, poses, atol=1e-6)
+
+
+def test_session_thread_policy(full):
+    """Conv graphs get ``threads``; the small graphs ``small_graph_threads``; spinning is off by default."""
+    from dbvio_runtime.odometer import CONV_GRAPHS
+
+    odo = Odometer.from_dir(full[1], options=OdometerOptions(threads=2))
+    for name, s in odo._sessions.items():
+        so = s.session.get_session_options()
+        assert so.intra_op_num_threads == (2 if name in CONV_GRAPHS else 1), name
+        assert so.get_session_config_entry("session.intra_op.allow_spinning") == "0"
+    legacy = Odometer.from_dir(full[1], options=OdometerOptions(threads=2, small_graph_threads=None, spin=True))
+    assert all(s.session.get_session_options().intra_op_num_threads == 2 for s in legacy._sessions.values())
+    with pytest.raises(InputError, match="small_graph_threads"):
+        OdometerOptions(small_graph_threads=0)
