@@ -31,3 +31,12 @@ def runtime_venv(tmp_path_factory, runtime_wheel) -> tuple[Path, Path]:
     from torchfree_venv import make_runtime_venv
 
     return make_runtime_venv(tmp_path_factory.mktemp("runtime_venv"), runtime_wheel)
+
+
+@pytest.fixture(scope="session")
+def full(tmp_path_factory):
+    """``(model, model_dir)``: the tiny random-init model every runtime test shares, exported once."""
+    pytest.importorskip("torch")
+    from runtime_streams import exported_tiny
+
+    return exported_tiny(tmp_path_factory.mktemp("models"))

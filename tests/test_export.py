@@ -26,11 +26,6 @@ def _one_torch_thread():
         yield
 
 
-@pytest.fixture(scope="session")
-def full(tmp_path_factory):
-    return exported_tiny(tmp_path_factory.mktemp("models"))
-
-
 def _random_inputs(piece, batch, seed):
     g = torch.Generator().manual_seed(seed)
     out = []

@@ -26,15 +26,9 @@ from hypothesis import strategies as st  # noqa: E402
 from dbvio_runtime import Manifest, Odometer  # noqa: E402
 from dbvio_runtime.errors import ManifestError, ModelIntegrityError  # noqa: E402
 from dbvio_runtime.manifest import MAX_MANIFEST_BYTES, parse_manifest  # noqa: E402
-from runtime_streams import exported_tiny  # noqa: E402
 
 #: hostile inputs tried, reported by test_report_hostile_count (summed over the tests below)
 COUNTS = {"hostile_files": 0, "manifest_docs_fuzzed": 0}
-
-
-@pytest.fixture(scope="session")
-def full(tmp_path_factory):
-    return exported_tiny(tmp_path_factory.mktemp("models"))
 
 
 @pytest.fixture()

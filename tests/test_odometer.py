@@ -12,14 +12,9 @@ pytest.importorskip("torch")
 from dbvio_runtime import InputError, Odometer, OdometerOptions, StepResult  # noqa: E402
 from dbvio_runtime.geometry import accumulate_poses, se3_exp_rt, se3_to_rotvec_trans  # noqa: E402
 from dbvio_runtime.imu import gravity_alignment  # noqa: E402
-from runtime_streams import R_BC, exported_tiny, make_stream, run_odometer, torch_reference_poses  # noqa: E402
+from runtime_streams import R_BC, make_stream, run_odometer, torch_reference_poses  # noqa: E402
 
 R0 = np.eye(3)
-
-
-@pytest.fixture(scope="session")
-def full(tmp_path_factory):
-    return exported_tiny(tmp_path_factory.mktemp("models"))
 
 
 @pytest.fixture(scope="module")

@@ -21,15 +21,10 @@ from dbvio_runtime.errors import (  # noqa: E402
     TimestampError,
 )
 from dbvio_runtime.odometer import OdometerOptions  # noqa: E402
-from runtime_streams import exported_tiny, make_stream, run_odometer  # noqa: E402
+from runtime_streams import make_stream, run_odometer  # noqa: E402
 
 R0 = np.eye(3)
 N_WARM = 6
-
-
-@pytest.fixture(scope="session")
-def full(tmp_path_factory):
-    return exported_tiny(tmp_path_factory.mktemp("models"))
 
 
 @pytest.fixture(scope="module")

@@ -24,7 +24,7 @@ from hypothesis import strategies as st  # noqa: E402
 from dbvio_runtime import Odometer  # noqa: E402
 from dbvio_runtime.errors import DbvioRuntimeError  # noqa: E402
 from dbvio_runtime.odometer import OdometerOptions  # noqa: E402
-from runtime_streams import exported_tiny, make_stream  # noqa: E402
+from runtime_streams import make_stream  # noqa: E402
 
 R0 = np.eye(3)
 N_FRAMES = 14
@@ -32,11 +32,6 @@ N_FRAMES = 14
 OPTIONS = OdometerOptions(threads=1, max_gap_s=0.5, max_imu_gap_s=0.02, max_imu_samples=5000)
 COUNTS = {"examples": 0, "bad_calls": 0, "valid_steps": 0}
 RESULT_FIELDS = ("index", "timestamp", "delta", "pose", "attitude", "rotvec", "trans")
-
-
-@pytest.fixture(scope="session")
-def full(tmp_path_factory):
-    return exported_tiny(tmp_path_factory.mktemp("models"))
 
 
 @pytest.fixture(scope="module")

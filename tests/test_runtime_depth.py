@@ -18,7 +18,7 @@ from dbvio_runtime.depth import (  # noqa: E402
 )
 from dbvio_runtime.errors import InputError, ModelIntegrityError  # noqa: E402
 from dbvio_runtime.preprocess import DepthNormalisation, preprocess_depth, preprocess_rgb  # noqa: E402
-from runtime_streams import R_BC, exported_tiny, make_stream, reference_windows, torch_threads  # noqa: E402
+from runtime_streams import R_BC, make_stream, reference_windows, torch_threads  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore:You are using the legacy TorchScript-based ONNX export")
 R0 = np.eye(3)
@@ -37,11 +37,6 @@ class TinyDepthNet(torch.nn.Module):
     def forward(self, x):
         y = torch.nn.functional.softplus(self.c2(torch.relu(self.c1(x))))
         return y * 8.0 + 0.5 if self.metric else y
-
-
-@pytest.fixture(scope="session")
-def full(tmp_path_factory):
-    return exported_tiny(tmp_path_factory.mktemp("models"))
 
 
 @pytest.fixture(scope="module")

@@ -14,12 +14,6 @@ pytest.importorskip("torch")
 from dbvio_runtime import Manifest, Odometer  # noqa: E402
 from dbvio_runtime.errors import ManifestError, ModelIntegrityError  # noqa: E402
 from dbvio_runtime.manifest import FORMAT_VERSION, sha256_file  # noqa: E402
-from runtime_streams import exported_tiny  # noqa: E402
-
-
-@pytest.fixture(scope="session")
-def full(tmp_path_factory):
-    return exported_tiny(tmp_path_factory.mktemp("models"))
 
 
 @pytest.fixture()

@@ -10,14 +10,9 @@ import pytest
 
 pytest.importorskip("torch")
 
-from runtime_streams import exported_tiny, make_stream  # noqa: E402
+from runtime_streams import make_stream  # noqa: E402
 
 README = Path(__file__).resolve().parents[1] / "README.md"
-
-
-@pytest.fixture(scope="session")
-def full(tmp_path_factory):
-    return exported_tiny(tmp_path_factory.mktemp("models"))
 
 
 def test_readme_embedding_example_runs(full, tmp_path, monkeypatch):

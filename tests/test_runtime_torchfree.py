@@ -18,7 +18,7 @@ from dbvio_runtime.euroc_reader import EurocSequence  # noqa: E402
 from dbvio_runtime.geometry import accumulate_poses, se3_exp_rt, se3_relative, se3_to_rotvec_trans  # noqa: E402
 from dbvio_runtime.imu import gravity_alignment  # noqa: E402
 from dbvio_runtime.trajectory_io import read_kitti, read_times, read_tum  # noqa: E402
-from runtime_streams import R_BC, exported_tiny, make_stream, ns_rounded, torch_reference_poses  # noqa: E402
+from runtime_streams import R_BC, make_stream, ns_rounded, torch_reference_poses  # noqa: E402
 from runtime_streams import write_euroc  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -43,11 +43,6 @@ CHILD = textwrap.dedent("""
     print("LEAKED", leaked)
     sys.exit(rc if not leaked else 3)
 """)
-
-
-@pytest.fixture(scope="session")
-def full(tmp_path_factory):
-    return exported_tiny(tmp_path_factory.mktemp("models"))
 
 
 @pytest.fixture(scope="module")

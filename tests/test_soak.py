@@ -23,15 +23,9 @@ from pathlib import Path
 import pytest
 
 pytest.importorskip("torch")
-from runtime_streams import exported_tiny  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 STEPS = 1000
-
-
-@pytest.fixture(scope="session")
-def full(tmp_path_factory):
-    return exported_tiny(tmp_path_factory.mktemp("models"))
 
 
 @pytest.fixture(scope="module")
