@@ -63,8 +63,6 @@ class DemoPlan:
     lengths_m: tuple[float, ...]
     acc_bias_m_s2: float = 0.05
     calibration_pairs: int = 32
-    #: cruise speeds of the training car drives (fractions of 15 m/s); held-out drives keep the preset's 0.35-0.7
-    train_car_speed_range: tuple[float, float] = (0.15, 0.7)
 
 
 FULL = DemoPlan("demo.toml", 64, 128, train_car=7, train_replay=7, train_seconds=30.0, test_car=2, test_replay=2,
@@ -90,8 +88,7 @@ def make_datasets(plan: DemoPlan, seed: int = 0, progress: bool = True) -> tuple
 
     specs: list[tuple[str, dict[str, Any]]] = []
     for i in range(plan.train_car):
-        specs.append(("train", dict(preset="car", seed=seed + 1 + i, seconds=plan.train_seconds,
-                                    car_speed_range=plan.train_car_speed_range)))
+        specs.append(("train", dict(preset="car", seed=seed + 1 + i, seconds=plan.train_seconds)))
     for i in range(plan.train_replay):
         specs.append(("train", dict(preset="kitti_replay", seed=seed + 101 + i, seconds=plan.train_seconds,
                                     start_s=5.0 + i * (plan.train_seconds + 5.0))))

@@ -93,13 +93,8 @@ def _smooth_noise(rng: np.random.Generator, t: NDArray, amplitude: float, period
     return amplitude * out / n
 
 
-def car_trajectory(seconds: float, seed: int, max_speed_m_s: float = 15.0, body_height_m: float = 1.0,
-                   base_speed_range: tuple[float, float] = (0.35, 0.7)) -> SplineTrajectory:
-    """KITTI-like drive: 0..15 m/s, yaw dominant (turn events + gentle curves), small pitch/roll.
-
-    The cruise speed is drawn from ``base_speed_range`` (fractions of ``max_speed_m_s``); the
-    random draws are the same for any range, so a seed keeps its route and events.
-    """
+def car_trajectory(seconds: float, seed: int, max_speed_m_s: float = 15.0, body_height_m: float = 1.0) -> SplineTrajectory:
+    """KITTI-like drive: 0..15 m/s, yaw dominant (turn events + gentle curves), small pitch/roll."""
     rng = np.random.default_rng(seed)
     dt = 0.01
     t = np.arange(0.0, seconds + 2.0 + dt / 2, dt)  # 1 s margin each side, shifted below
@@ -115,10 +110,7 @@ def car_trajectory(seconds: float, seed: int, max_speed_m_s: float = 15.0, body_
         yaw_rate[m] += angle / (0.5 * dur) * bump
         turn_level[m] = np.maximum(turn_level[m], bump)
         t_ev += dur + rng.uniform(6.0, 20.0)
-    lo, hi = base_speed_range
-    if not 0.0 <= lo <= hi <= 1.0:
-        raise InputError(f"base_speed_range must satisfy 0 <= lo <= hi <= 1, got {base_speed_range}")
-    base = (lo + (hi - lo) * rng.uniform()) * max_speed_m_s + _smooth_noise(rng, t, 0.5 * max_speed_m_s, (10.0, 40.0))
+    base = rng.uniform(0.35, 0.7) * max_speed_m_s + _smooth_noise(rng, t, 0.5 * max_speed_m_s, (10.0, 40.0))
     speed = np.clip(base * (1.0 - 0.55 * turn_level), 0.0, max_speed_m_s)
     speed = np.clip(gaussian_filter1d(speed, 0.8 / dt), 0.0, max_speed_m_s)
     yaw = rng.uniform(-np.pi, np.pi) + np.cumsum(yaw_rate) * dt

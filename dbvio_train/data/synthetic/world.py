@@ -91,13 +91,12 @@ def intrinsics(height: int, width: int, focal_per_width: float) -> NDArray[np.fl
 
 
 def make_trajectory(preset: str, seconds: float, seed: int, start_s: float | None = None,
-                    data_dir: Path | None = None,
-                    car_speed_range: tuple[float, float] = (0.35, 0.7)) -> tuple[SplineTrajectory, float | None]:
+                    data_dir: Path | None = None) -> tuple[SplineTrajectory, float | None]:
     """The body trajectory of ``preset`` over at least ``[-1, seconds + 1]`` s (and its replay start)."""
     rig = RIGS[preset]
     data_dir = shared_data_dir() if data_dir is None else Path(data_dir)
     if preset == "car":
-        return car_trajectory(seconds, seed, base_speed_range=car_speed_range), None
+        return car_trajectory(seconds, seed), None
     if preset == "mav":
         return mav_trajectory(seconds, seed), None
     if preset == "kitti_replay":
@@ -136,12 +135,9 @@ def make_sequence(
     start_s: float | None = None,
     data_dir: str | Path | None = None,
     name: str | None = None,
-    car_speed_range: tuple[float, float] = (0.35, 0.7),
     depth_degradation: DepthDegradation | None = None,
 ) -> SyntheticSequence:
     """One synthetic run (see the module docstring for the presets); frames render lazily.
-
-    ``car_speed_range``: the car preset's cruise-speed range (fractions of 15 m/s).
 
     ``depth_degradation`` (default none: exact metric depth) degrades every depth map from
     ``seed`` and the frame index (:mod:`.depth_degrade`); ``seq.depth_scale`` is its factor.
@@ -153,8 +149,7 @@ def make_sequence(
     rig = RIGS[preset]
     fps = rig.frame_rate_hz if frame_rate_hz is None else float(frame_rate_hz)
     kpf = rig.imu_per_frame if imu_per_frame is None else int(imu_per_frame)
-    traj, replay_start = make_trajectory(preset, seconds, seed, start_s, None if data_dir is None else Path(data_dir),
-                                         car_speed_range)
+    traj, replay_start = make_trajectory(preset, seconds, seed, start_s, None if data_dir is None else Path(data_dir))
     n = int(np.floor(seconds * fps + 1e-6)) + 1
     times = np.arange(n) / fps
     T_bc = rig.T_body_cam
