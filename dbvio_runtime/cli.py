@@ -24,9 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import DbvioRuntimeError
-
-#: the training side's window for gravity alignment (dbvio_train.data.sequence.GRAVITY_ALIGN_WINDOW_S)
-GRAVITY_ALIGN_WINDOW_S = 0.5
+from .imu import GRAVITY_ALIGN_WINDOW_S
 
 
 def _progress(total: int, disable: bool):
@@ -56,7 +54,7 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
                  gravity_window_s: float = GRAVITY_ALIGN_WINDOW_S):
     """Run the model over the sequence; returns the odometer (its ``trajectory`` holds the result)."""
     from .euroc_reader import EurocSequence
-    from .imu import gravity_alignment
+    from .imu import initial_camera_attitude
     from .odometer import Odometer
 
     depth_source = None
@@ -82,10 +80,8 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
             continue
         R0 = None
         if not odo.initialised:
-            sel = (seq.imu[:, 0] >= t_s - 1e-3) & (seq.imu[:, 0] <= t_s + gravity_window_s)
-            acc = seq.imu[sel, 4:7] if np.any(sel) else seq.imu[:1, 4:7]
             try:
-                R0 = gravity_alignment(acc) @ odo.manifest.R_bc
+                R0 = initial_camera_attitude(seq.imu, t_s, odo.manifest.R_bc, gravity_window_s)
             except DbvioRuntimeError as e:
                 raise DbvioRuntimeError(f"{seq_dir}: cannot align the first frame with gravity: {e}") from e
         try:

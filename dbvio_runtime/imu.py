@@ -32,6 +32,8 @@ IMU_COLUMNS = ("t_s", "gyro_x_rad_s", "gyro_y_rad_s", "gyro_z_rad_s", "acc_x_m_s
 GRAVITY_M_S2 = 9.80665
 #: a window may start/end this far (s) outside the IMU stream and still be served (clock jitter)
 DEFAULT_EDGE_TOLERANCE_S = 1e-3
+#: accelerometer seconds after the first frame averaged for the initial attitude (training and dbvio-run)
+GRAVITY_ALIGN_WINDOW_S = 0.5
 
 
 def validate_imu(imu: ArrayLike, name: str = "imu", min_samples: int = 1) -> NDArray[np.float64]:
@@ -193,3 +195,15 @@ def gravity_alignment(acc_m_s2: ArrayLike) -> NDArray[np.float64]:
     roll = np.arctan2(f[1], f[2])
     pitch = np.arctan2(-f[0], np.hypot(f[1], f[2]))
     return euler_zyx_to_matrix(np.array([roll, pitch, 0.0]))
+
+
+def initial_camera_attitude(
+    imu: ArrayLike, t0_s: float, R_bc: ArrayLike, window_s: float = GRAVITY_ALIGN_WINDOW_S
+) -> NDArray[np.float64]:
+    """AGE's start ``R_world_cam``: gravity alignment of the samples in ``[t0 - 1 ms, t0 + window_s]``
+    (the first sample if none), composed with ``R_bc``.  One definition for training data
+    (``Sequence.initial_attitude``) and whole-sequence runs (``dbvio-run``)."""
+    a = np.asarray(imu, dtype=np.float64)
+    sel = (a[:, 0] >= t0_s - 1e-3) & (a[:, 0] <= t0_s + window_s)
+    acc = a[sel, 4:7] if np.any(sel) else a[:1, 4:7]
+    return gravity_alignment(acc) @ np.asarray(R_bc, dtype=np.float64)

@@ -129,9 +129,15 @@ def test_cli_reports_a_model_that_needs_depth(full, sequence, tmp_path, capsys):
 
 def test_cli_gravity_window_matches_the_training_side():
     from dbvio_runtime.cli import GRAVITY_ALIGN_WINDOW_S
-    from dbvio_train.data.sequence import GRAVITY_ALIGN_WINDOW_S as TRAIN_WINDOW_S
+    from dbvio_runtime.imu import GRAVITY_ALIGN_WINDOW_S as SHARED_WINDOW_S
+    from dbvio_runtime.imu import initial_camera_attitude
+    from dbvio_train.data.synthetic import make_sequence
 
-    assert GRAVITY_ALIGN_WINDOW_S == TRAIN_WINDOW_S
+    assert GRAVITY_ALIGN_WINDOW_S == SHARED_WINDOW_S
+    # the training side's AGE start is the same function dbvio-run calls
+    seq = make_sequence("car", seconds=2.0, height=16, width=32, seed=4)
+    np.testing.assert_array_equal(seq.initial_attitude,
+                                  initial_camera_attitude(seq.imu, seq.times_s[0], seq.R_bc, GRAVITY_ALIGN_WINDOW_S))
 
 
 def test_importing_the_runtime_is_light():

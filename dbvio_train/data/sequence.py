@@ -19,13 +19,12 @@ from numpy.typing import ArrayLike, NDArray
 
 from dbvio_runtime.errors import InputError
 from dbvio_runtime.geometry import se3_relative, se3_to_rotvec_trans
-from dbvio_runtime.imu import AttitudeIntegrator, gravity_alignment, resample_imu, validate_imu
+from dbvio_runtime.imu import AttitudeIntegrator, initial_camera_attitude, resample_imu, validate_imu
 
 RgbLoader = Callable[[int], NDArray[np.uint8]]
 DepthLoader = Callable[[int], NDArray[np.float32]]
 
 #: the gravity alignment of a non-gravity-aligned GT world averages the IMU over this long (s)
-GRAVITY_ALIGN_WINDOW_S = 0.5
 
 
 class Sequence:
@@ -134,14 +133,11 @@ class Sequence:
         """``R_world_cam`` of frame 0 in a gravity-aligned (z up, yaw 0) world: AGE's start.
 
         Computed exactly as the runtime does (``dbvio-run``; an application passes the same):
-        gravity alignment of the accelerometer over the first ``GRAVITY_ALIGN_WINDOW_S``,
+        gravity alignment of the accelerometer over the first ``GRAVITY_ALIGN_WINDOW_S`` (``dbvio_runtime.imu``),
         composed with ``R_bc`` -- never from ground truth, even where it is gravity aligned,
         so training sees the attitude sequences the deployed odometer will compute.
         """
-        t0 = self.times_s[0]
-        sel = (self.imu[:, 0] >= t0 - 1e-3) & (self.imu[:, 0] <= t0 + GRAVITY_ALIGN_WINDOW_S)
-        acc = self.imu[sel, 4:7] if np.count_nonzero(sel) >= 1 else self.imu[:1, 4:7]
-        return gravity_alignment(acc) @ self.R_bc
+        return initial_camera_attitude(self.imu, float(self.times_s[0]), self.R_bc)
 
     def imu_windows(self, k: int) -> NDArray[np.float64]:
         """``(N-1, k+1, 7)``: the runtime's window rule (``resample_imu``) for every frame pair."""
