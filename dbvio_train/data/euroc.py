@@ -160,7 +160,6 @@ def load_euroc(seq_dir: str | Path, name: str | None = None, cache_images: bool 
         image_size=(h, w),
         rgb_loader=lambda i: _imread_rgb(frame_files[i]),
         depth_loader=depth_loader,
-        gt_world_gravity_aligned=True,
         cache_images=cache_images,
     )
     seq.time_origin_ns = t0_ns

@@ -39,8 +39,8 @@ Choices (each one a known trap of learned-VIO code):
   ``image_02/timestamps.txt`` of the ``_sync`` drive (whose frame numbering the odometry table
   uses), else of the ``_extract`` drive, else (warning) assumed to be the first OXTS stamp +
   ``start`` mean frame intervals of ``times.txt``.
-* **Attitude.** The world is the first camera, not gravity aligned: AGE starts from the
-  gravity direction of the first IMU samples (``Sequence(gt_world_gravity_aligned=False)``).
+* **Attitude.** The world is the first camera, not gravity aligned: AGE starts, as for every
+  source, from the gravity direction of the first IMU samples (``Sequence.initial_attitude``).
 """
 
 from __future__ import annotations
@@ -394,7 +394,6 @@ def load_kitti(
         image_size=first.shape[:2],
         rgb_loader=lambda i: _imread_rgb(frame_files[i]),
         depth_loader=None if depth_files is None else (lambda i: read_depth_file(depth_files[i])),
-        gt_world_gravity_aligned=False,
         cache_images=cache_images,
     )
     seq.imu_report = report

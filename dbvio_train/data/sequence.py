@@ -32,9 +32,7 @@ class Sequence:
 
     ``rgb_loader(i)`` returns frame *i* as uint8 ``(H, W, 3)`` **RGB**; ``depth_loader(i)``
     float32 ``(H, W)`` metres (holes 0/NaN) or the loader is ``None`` when the source has no
-    depth.  ``gt_world_gravity_aligned`` records whether the GT world has z up (synthetic,
-    EuRoC) or not (KITTI: world = first camera); the AGE start never uses it (see
-    :attr:`initial_attitude`).
+    depth.  The AGE start comes from the IMU, never from the GT world (:attr:`initial_attitude`).
     """
 
     def __init__(
@@ -48,7 +46,6 @@ class Sequence:
         image_size: tuple[int, int],
         rgb_loader: RgbLoader,
         depth_loader: DepthLoader | None = None,
-        gt_world_gravity_aligned: bool = True,
         cache_images: bool = False,
     ):
         self.name = str(name)
@@ -72,7 +69,6 @@ class Sequence:
         if self.T_bc.shape != (4, 4) or self.K.shape != (3, 3):
             raise InputError(f"{name}: T_bc must be (4, 4) and K (3, 3), got {self.T_bc.shape}, {self.K.shape}")
         self.image_size = (int(image_size[0]), int(image_size[1]))  # (H, W)
-        self.gt_world_gravity_aligned = bool(gt_world_gravity_aligned)
         self._rgb_loader = rgb_loader
         self._depth_loader = depth_loader
         self.cache_images = bool(cache_images)

@@ -183,7 +183,6 @@ def make_sequence(
         image_size=(height, width),
         rgb_loader=lambda i: render(i)[0],
         depth_loader=lambda i: render(i)[1],
-        gt_world_gravity_aligned=True,
         cache_images=False,  # the renderer's own cache holds both
     )
     seq.trajectory, seq.scene = traj, scene
