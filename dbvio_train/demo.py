@@ -135,16 +135,6 @@ def run_runtime(model_dir: Path, seq_dir: Path, out_tum: Path) -> None:
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
-def _score(T_gt: np.ndarray, T_est: np.ndarray, lengths_m: tuple[float, ...]) -> dict[str, Any]:
-    from dbvio_train.eval.ate_rpe import absolute_trajectory_error
-    from dbvio_train.eval.kitti_metric import kitti_metric
-
-    km = kitti_metric(T_gt, T_est, lengths_m)
-    ate = absolute_trajectory_error(T_gt, T_est, "none")
-    return {"kitti": km, "t_rel_pct": km.t_rel_pct, "r_rel_deg_per_km": km.r_rel_deg_per_km,
-            "ate_rmse_m": ate.rmse_m, "num_segments": km.num_segments}
-
-
 def _dead_reckoning(seq) -> np.ndarray:
     from dbvio_train.baselines import imu_dead_reckoning, initial_velocity
 
@@ -198,6 +188,7 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     from dbvio_train.eval.tables import SequenceScores, results_table_markdown
     from dbvio_train.train.checkpoint import git_commit
     from dbvio_train.train.config import load_config
+    from dbvio_train.train.evaluate import evaluate_sequence
     from dbvio_train.train.loop import train
     from export.to_onnx import export_model
 
@@ -255,7 +246,7 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
         _write_trajectories(traj_dir / "ground_truth", seq.name, seq.times_s, T_gt)
         for method, T in ests.items():
             _write_trajectories(traj_dir / method, seq.name, seq.times_s, T)
-            scores[method][seq.name] = _score(T_gt, T, plan.lengths_m)
+            scores[method][seq.name] = evaluate_sequence(T_gt, T, plan.lengths_m)
         files = [
             plot_trajectories_top_view(plots_dir / f"{seq.name}_top_view.png", T_gt,
                                        {METHOD_LABELS[m]: T for m, T in ests.items()}, title=seq.name),
