@@ -2,8 +2,10 @@
 
 The odometer is built with its public constructor from :class:`TimedSession` wrappers of
 the runtime's own :class:`~dbvio_runtime.sessions.GraphSession`, so the step is exactly the
-shipped code and each graph's share is measured inside it; glue = step - sum(graphs)
-(pre-processing, resampling, AGE, concatenation, copies, validation).
+shipped code and each graph's share is measured inside it.  Graphs of one level may run
+concurrently (:mod:`dbvio_runtime.schedule`), so each run is recorded as an interval and
+glue = step - the time covered by at least one graph (pre-processing, resampling, AGE,
+concatenation, copies, validation, thread hand-over).
 """
 
 from __future__ import annotations
@@ -25,26 +27,36 @@ from .timing import Timing, summarize, time_fn
 from .workload import SyntheticStream
 
 
-#: the graphs that carry ~all FLOPs (conv encoders, fusion); the rest are tiny
-
-
 class TimedSession:
-    """A GraphSession that records the wall time of every ``run``."""
+    """A GraphSession that records the ``(start, end)`` wall-clock interval of every ``run``."""
 
     def __init__(self, inner: GraphSession):
         self.inner = inner
-        self.times_s: list[float] = []
-        self.record = True
+        self.intervals: list[tuple[float, float]] = []
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.inner, name)
 
+    @property
+    def times_s(self) -> list[float]:
+        return [b - a for a, b in self.intervals]
+
     def run(self, env: Any) -> Any:
         t0 = time.perf_counter()
         out = self.inner.run(env)
-        if self.record:
-            self.times_s.append(time.perf_counter() - t0)
+        self.intervals.append((t0, time.perf_counter()))
         return out
+
+
+def covered_s(intervals: list[tuple[float, float]]) -> float:
+    """Length of the union of intervals (time during which at least one graph ran)."""
+    total, end = 0.0, -np.inf
+    for a, b in sorted(intervals):
+        if b <= end:
+            continue
+        total += b - max(a, end)
+        end = b
+    return total
 
 
 @dataclass
@@ -58,11 +70,12 @@ class TimedOdometer:
     step_times_s: list[float] = field(default_factory=list)
 
     @classmethod
-    def load(cls, model_dir: str | Path, threads: int | None = 2, seed: int = 0) -> "TimedOdometer":
+    def load(cls, model_dir: str | Path, threads: int | None = 2, seed: int = 0, parallel: bool = True,
+             graph_cache: Any = "auto") -> "TimedOdometer":
         """The shipped session policy (``Odometer.from_dir``'s ``load_sessions``), each session timed."""
         t0 = time.perf_counter()
         manifest = Manifest.load(model_dir, verify=False)
-        opts = OdometerOptions(threads=threads, keep_trajectory=False)
+        opts = OdometerOptions(threads=threads, keep_trajectory=False, parallel=parallel, graph_cache=graph_cache)
         sessions = {name: TimedSession(s) for name, s in load_sessions(manifest, opts).items()}
         odo = Odometer(manifest, sessions, opts)
         load_s = time.perf_counter() - t0
@@ -90,18 +103,20 @@ class TimedOdometer:
     def clear(self) -> None:
         self.step_times_s.clear()
         for s in self.sessions.values():
-            s.times_s.clear()
+            s.intervals.clear()
 
     def breakdown(self) -> dict[str, Any]:
-        """Step and per-graph statistics over the recorded steps; glue = step - sum of graphs (per step)."""
+        """Step and per-graph statistics over the recorded steps; glue = step - time covered by graphs."""
         steps = np.asarray(self.step_times_s)
         graphs = {n: np.asarray(s.times_s) for n, s in self.sessions.items()}
         if any(g.size != steps.size for g in graphs.values()):
             raise RuntimeError("graph and step records disagree (a graph did not run every step?)")
-        glue = steps - sum(graphs.values())
+        covered = np.array([covered_s([s.intervals[i] for s in self.sessions.values()]) for i in range(steps.size)])
+        glue = steps - covered
         out = {"step": summarize("step", steps).to_dict(), "glue": summarize("glue", glue).to_dict(),
                "graphs": {n: summarize(n, g).to_dict() for n, g in graphs.items()}}
         out["graphs_sum_median_ms"] = round(float(np.median(sum(graphs.values()))) * 1e3, 3)
+        out["graphs_covered_median_ms"] = round(float(np.median(covered)) * 1e3, 3)
         out["glue_fraction"] = round(float(np.median(glue / steps)), 4)
         return out
 

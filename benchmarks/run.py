@@ -27,6 +27,7 @@ import argparse
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import time
@@ -76,9 +77,9 @@ def export_cached(name: str, cache: Path, quick: bool, seed: int = 0) -> tuple[A
     return model, out, time.perf_counter() - t0
 
 
-def _soak(model_dir: Path, steps: int, threads: int) -> dict:
+def _soak(model_dir: Path, steps: int, threads: int, graph_cache: str | Path = "auto") -> dict:
     out = subprocess.run([sys.executable, str(Path(__file__).with_name("soak.py")), "--model", str(model_dir),
-                          "--steps", str(steps), "--threads", str(threads),
+                          "--steps", str(steps), "--threads", str(threads), "--graph-cache", str(graph_cache),
                           "--sample-every", str(max(1, steps // 100))],
                          capture_output=True, text=True, timeout=1800, check=True)
     return json.loads(out.stdout)
@@ -93,13 +94,25 @@ def bench_config(name: str, args: argparse.Namespace, peak_gflops: float) -> dic
 
     model, model_dir, export_s = export_cached(name, args.cache, args.quick)
     prof = profile_step(model.cfg, name)
-    fp = TimedOdometer.load(model_dir, threads=args.threads)
-    q8 = TimedOdometer.load(model_dir / "int8", threads=args.threads)
-    start = {"ort_fp32": fp.start(), "ort_int8": q8.start()}
-    fns = {"torch_eager": step_fn(model), "torch_bf16": step_fn(model, bf16=True), "ort_fp32": fp.step,
-           "ort_int8": q8.step}
+    graph_cache = args.out / "graph_cache" / name
+    shutil.rmtree(graph_cache, ignore_errors=True)
+    # memory first, in fresh processes: the first load (builds the optimised-graph cache), then
+    # the shipped steady state (cache warm), then without a cache
+    soak_steps = args.soak_steps if args.soak_steps is not None else (200 if args.quick else
+                                                                       (10_000 if name == "small" else 100))
+    soak_first = _soak(model_dir, min(soak_steps, 20), args.soak_threads, graph_cache)
+    soak = _soak(model_dir, soak_steps, args.soak_threads, graph_cache)
+    soak_nocache = _soak(model_dir, min(soak_steps, 20), args.soak_threads, "none")
+    for s_ in (soak_first, soak, soak_nocache):
+        s_.pop("samples", None) if not args.keep_samples else None
+    variants = {"ort_fp32": (model_dir, True), "ort_int8": (model_dir / "int8", True),
+                "ort_fp32_sequential": (model_dir, False), "ort_int8_sequential": (model_dir / "int8", False)}
+    odos = {k: TimedOdometer.load(d, threads=args.threads, parallel=par, graph_cache=graph_cache)
+            for k, (d, par) in variants.items()}
+    start = {k: o.start() for k, o in odos.items()}
+    fns = {"torch_eager": step_fn(model), "torch_bf16": step_fn(model, bf16=True), **{k: o.step for k, o in odos.items()}}
     timings = interleaved(fns, args.repeats, block=args.block)
-    bd = {"ort_fp32": fp.breakdown(), "ort_int8": q8.breakdown()}
+    bd = {k: o.breakdown() for k, o in odos.items()}
     pre = {k: v.to_dict() for k, v in time_preprocessing(model_dir, repeats=args.repeats).items()}
 
     flops = prof.flops_step
@@ -115,10 +128,6 @@ def bench_config(name: str, args: argparse.Namespace, peak_gflops: float) -> dic
     enc = [g for g in ("rgb_encoder", "depth_encoder") if g in graph_eff]
     enc_flops = sum(prof.flops[g] for g in enc)
     enc_ms = sum(bd["ort_fp32"]["graphs"][g]["median_ms"] for g in enc)
-    soak_steps = args.soak_steps if args.soak_steps is not None else (200 if args.quick else
-                                                                       (10_000 if name == "small" else 100))
-    soak = _soak(model_dir, soak_steps, args.soak_threads)
-    soak.pop("samples", None) if not args.keep_samples else None
     res: dict[str, Any] = {
         "config": name, "input_hw": [model.cfg.height, model.cfg.width], "width_mult": model.cfg.width_mult,
         "params_step": prof.params_step, "gflop_step": round(flops / 1e9, 4),
@@ -128,9 +137,14 @@ def bench_config(name: str, args: argparse.Namespace, peak_gflops: float) -> dic
         "glue_ms": bd["ort_fp32"]["glue"]["median_ms"], "glue_fraction": bd["ort_fp32"]["glue_fraction"],
         "int8_glue_ms": bd["ort_int8"]["glue"]["median_ms"],
         "rss_mb": soak["peak_rss_mb"], "steady_rss_mb": soak["steady_rss_mb"],
-        "rss_drift_mb": soak["steady_drift_mb"], "soak": soak,
+        "rss_drift_mb": soak["steady_drift_mb"], "soak": soak, "soak_first_load": soak_first,
+        "soak_no_graph_cache": soak_nocache,
+        "ort_fp32_sequential_ms": round(med["ort_fp32_sequential"], 3),
+        "ort_int8_sequential_ms": round(med["ort_int8_sequential"], 3),
         "ratios": {
             "eager_over_ort_fp32": round(med["torch_eager"] / med["ort_fp32"], 3),
+            "sequential_over_parallel_fp32": round(med["ort_fp32_sequential"] / med["ort_fp32"], 3),
+            "sequential_over_parallel_int8": round(med["ort_int8_sequential"] / med["ort_int8"], 3),
             "int8_over_bf16": round(med["ort_int8"] / med["torch_bf16"], 3),
             "bf16_over_eager": round(med["torch_bf16"] / med["torch_eager"], 3),
             "floor_over_ort_fp32": round(floor_ms / med["ort_fp32"], 3),
@@ -192,7 +206,7 @@ def render_markdown(doc: dict[str, Any]) -> str:
                          f"{q.get('p90_ms', float('nan')):.3f}",
                          "-" if not eff else f"{eff['gflop']:.3f}", "-" if not eff else f"{eff['achieved_gflops']:.0f}",
                          "-" if not eff else f"{100 * eff['fraction_of_peak']:.0f} %"])
-        rows.append(["glue (step - graphs)", f"{f32['glue']['median_ms']:.3f}", f"{f32['glue']['p90_ms']:.3f}",
+        rows.append(["glue (step - time in graphs)", f"{f32['glue']['median_ms']:.3f}", f"{f32['glue']['p90_ms']:.3f}",
                      f"{i8['glue']['median_ms']:.3f}", f"{i8['glue']['p90_ms']:.3f}", "", "", ""])
         rows.append(["full step", f"{f32['step']['median_ms']:.3f}", f"{f32['step']['p90_ms']:.3f}",
                      f"{i8['step']['median_ms']:.3f}", f"{i8['step']['p90_ms']:.3f}", f"{c['gflop_step']:.3f}", "", ""])
@@ -205,10 +219,19 @@ def render_markdown(doc: dict[str, Any]) -> str:
                    f"{w['ort_fp32']['first_step_ms']:.1f}; int8 load {w['ort_int8']['load_ms']:.0f}, first "
                    f"{w['ort_int8']['first_step_ms']:.1f}; torch eager first {w['torch_eager_first_ms']:.1f}, bf16 "
                    f"first {w['torch_bf16_first_ms']:.1f}  ")
+        r = c["ratios"]
+        out.append(f"graph schedule (same run): sequential policy fp32 {c['ort_fp32_sequential_ms']:.1f} ms "
+                   f"({r['sequential_over_parallel_fp32']:.2f}x the parallel step), int8 "
+                   f"{c['ort_int8_sequential_ms']:.1f} ms ({r['sequential_over_parallel_int8']:.2f}x)  ")
         s = c["soak"]
-        out.append(f"memory (fp32 runtime alone, {s['steps']} steps): after load {s['rss_after_load_mb']:.0f} MB, peak "
+        out.append(f"memory (fp32 runtime alone, {s['steps']} steps, optimised-graph cache warm): after load "
+                   f"{s['rss_after_load_mb']:.0f} MB, peak "
                    f"{s['peak_rss_mb']:.0f} MB, steady {s['steady_rss_mb']:.0f} MB, drift {s['steady_drift_mb']:.2f} MB, "
-                   f"slope {s['steady_slope_mb_per_1000_steps']:.3f} MB/1000 steps\n")
+                   f"slope {s['steady_slope_mb_per_1000_steps']:.3f} MB/1000 steps  ")
+        f1, nc = c["soak_first_load"], c["soak_no_graph_cache"]
+        out.append(f"memory, first load (builds the cache): peak {f1['peak_rss_mb']:.0f} MB, load {f1['load_ms']:.0f} ms; "
+                   f"no cache: peak {nc['peak_rss_mb']:.0f} MB, load {nc['load_ms']:.0f} ms; warm cache load "
+                   f"{s['load_ms']:.0f} ms; process before loading: {s['rss_start_mb']:.0f} MB\n")
     if doc.get("training"):
         out.append("## Training data path and throughput (small config)\n")
         out.append("```\n" + json.dumps(doc["training"], indent=1) + "\n```\n")

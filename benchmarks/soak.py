@@ -113,7 +113,7 @@ class RealisticStream:
 
 
 def soak(model_dir: str | Path, steps: int, threads: int | None = 2, sample_every: int = 100,
-         stream: str = "realistic", seed: int = 0) -> dict:
+         stream: str = "realistic", seed: int = 0, graph_cache: str = "auto") -> dict:
     """Run ``steps`` odometer steps; return RSS samples and their summary (MiB), latency and events."""
     from benchmarks.memory import peak_rss_mb, rss_mb
     from benchmarks.workload import SyntheticStream
@@ -122,7 +122,9 @@ def soak(model_dir: str | Path, steps: int, threads: int | None = 2, sample_ever
 
     rss_start = rss_mb()
     t0 = time.perf_counter()
-    odo = Odometer.from_dir(model_dir, options=OdometerOptions(threads=threads, keep_trajectory=False))
+    cache = None if graph_cache == "none" else graph_cache
+    odo = Odometer.from_dir(model_dir, options=OdometerOptions(threads=threads, keep_trajectory=False,
+                                                               graph_cache=cache))
     load_s = time.perf_counter() - t0
     rss_loaded = rss_mb()
     m = odo.manifest
@@ -160,7 +162,7 @@ def soak(model_dir: str | Path, steps: int, threads: int | None = 2, sample_ever
     slope = float(np.polyfit(hidx, half, 1)[0] * 1000) if half.size >= 2 else 0.0
     q = max(len(step_s) // 4, 1)
     return {
-        "model": str(model_dir), "steps": steps, "threads": threads, "stream": stream,
+        "model": str(model_dir), "steps": steps, "threads": threads, "stream": stream, "graph_cache": graph_cache,
         "rss_start_mb": round(rss_start, 2), "rss_after_load_mb": round(rss_loaded, 2),
         "peak_rss_mb": round(peak_rss_mb(), 2), "steady_rss_mb": round(float(np.median(half)), 2),
         "steady_drift_mb": round(float(half.max() - half.min()), 3),
@@ -183,9 +185,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sample-every", type=int, default=100)
     ap.add_argument("--stream", choices=("realistic", "uniform"), default="realistic")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--graph-cache", default="auto",
+                    help="optimised-graph cache folder, 'auto' (the runtime default) or 'none'")
     ap.add_argument("--json", type=Path, help="write the result here (default: stdout)")
     args = ap.parse_args(argv)
-    res = soak(args.model, args.steps, args.threads, args.sample_every, args.stream, args.seed)
+    res = soak(args.model, args.steps, args.threads, args.sample_every, args.stream, args.seed, args.graph_cache)
     text = json.dumps(res, indent=1)
     if args.json:
         args.json.write_text(text + "\n", encoding="utf-8")

@@ -152,10 +152,29 @@ class Manifest:
             )
         return data
 
+    def verified_path(self, graph: GraphSpec) -> Path:
+        """The graph's file after a streamed sha256 check (no copy of it is held in memory).
+
+        The runtime builds sessions from this path: reading a graph into a Python ``bytes``
+        first costs its size again in RSS while onnxruntime parses it (measured on the paper
+        model: 909 vs 627 MB peak).  The file could in principle change between this check and
+        onnxruntime's read; the folder is the deployer's, so that is accepted.
+        """
+        path = self.graph_path(graph)
+        try:
+            digest = sha256_file(path)
+        except OSError as e:
+            raise ModelIntegrityError(f"graph {graph.name!r}: cannot read {graph.file!r}: {e}") from e
+        if digest != graph.sha256:
+            raise ModelIntegrityError(
+                f"graph {graph.name!r}: sha256 of {graph.file!r} is {digest}, manifest says {graph.sha256}"
+            )
+        return path
+
     def verify_files(self) -> None:
         """Check every graph's path and sha256 (no session is built)."""
         for g in self.graphs:
-            self.read_verified(g)
+            self.verified_path(g)
 
     # ------------------------------------------------------------------ load
     @classmethod

@@ -63,38 +63,44 @@ from .geometry import se3_exp_rt
 from .imu import DEFAULT_EDGE_TOLERANCE_S, AttitudeIntegrator, age_relative_rotation, gravity_alignment, resample_imu
 from .manifest import Manifest
 from .preprocess import check_depth_map, preprocess_depth, preprocess_rgb
+from .schedule import CONV_GRAPHS, GraphRunner, graph_levels, resolve_threads, thread_plan
 
-
-#: the graphs that carry the step's FLOPs; every other graph is small (see OdometerOptions)
-CONV_GRAPHS = ("rgb_encoder", "depth_encoder", "visual_fusion")
+__all__ = ["CONV_GRAPHS", "Odometer", "OdometerOptions", "OdometerState", "StepResult", "load_sessions"]
 
 
 def load_sessions(manifest: Manifest, opts: "OdometerOptions") -> dict[str, Any]:
     """One sha256-verified, I/O-checked session per graph, with the options' thread policy."""
-    from .sessions import GraphSession
+    from .sessions import open_graph
 
-    sessions = {}
-    for g in manifest.graphs:
-        small = g.name not in CONV_GRAPHS and opts.small_graph_threads is not None
-        threads = opts.small_graph_threads if small else opts.threads
-        sessions[g.name] = GraphSession(g, manifest.read_verified(g), providers=opts.providers, threads=threads,
-                                        spin=opts.spin)
-    return sessions
+    plan = thread_plan(graph_levels(manifest), opts.threads, opts.small_graph_threads, opts.parallel)
+    cache = opts.resolved_graph_cache()
+    return {g.name: open_graph(manifest, g, providers=opts.providers, threads=plan[g.name], spin=opts.spin,
+                               arena=opts.memory_arena, cache_dir=cache)
+            for g in manifest.graphs}
 
 
 @dataclass(frozen=True)
 class OdometerOptions:
     """Runtime configuration (never changed by a call)."""
 
-    #: intra-op threads of the conv graphs (encoders, visual fusion; None: onnxruntime's default)
+    #: the step's core budget (None: the CPUs this process may use).  Sequential: the conv
+    #: graphs' intra-op threads; parallel: shared by the conv graphs of a level
     threads: int | None = None
     #: intra-op threads of the small graphs (inertial encoders, decoder branches; None: ``threads``):
     #: they gain nothing from a second thread, and every graph has its own pool, which on a
     #: 2-core CPU contends with the next graph's (benchmarks/run.py measures it)
     small_graph_threads: int | None = 1
+    #: run independent graphs (the two encoders, the two branches) concurrently, one core each
+    #: (see dbvio_runtime.schedule); False: one graph after the other
+    parallel: bool = True
     #: let idle onnxruntime workers busy-wait after their graph (see sessions.session_options);
     #: off by default: on 2 cores it cut the paper-size int8 step from ~165-197 ms to ~56-71 ms
     spin: bool = False
+    #: onnxruntime's per-session memory arena (keeps each graph's activation high-water mark)
+    memory_arena: bool = False
+    #: folder of optimised graphs (see dbvio_runtime.ort_cache): "auto" = $DBVIO_CACHE_DIR or
+    #: ~/.cache/dbvio/ort; None = optimise at every load (more memory, slower start)
+    graph_cache: str | Path | None = "auto"
     #: onnxruntime execution providers (None: CPU)
     providers: tuple[str, ...] | None = None
     #: the largest frame interval accepted (s); longer gaps raise TimestampError
@@ -112,7 +118,18 @@ class OdometerOptions:
     #: keep the accumulated trajectory in memory for :meth:`Odometer.write_trajectory`
     keep_trajectory: bool = True
 
+    def resolved_graph_cache(self) -> Path | None:
+        if self.graph_cache is None:
+            return None
+        if self.graph_cache == "auto":
+            from .ort_cache import default_cache_dir
+
+            return default_cache_dir()
+        return Path(self.graph_cache)
+
     def __post_init__(self) -> None:
+        if not isinstance(self.graph_cache, (str, Path, type(None))):
+            raise InputError(f"OdometerOptions.graph_cache must be a folder, 'auto' or None, got {self.graph_cache!r}")
         for name in ("threads", "small_graph_threads"):
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
@@ -185,12 +202,13 @@ class Odometer:
         self.manifest = manifest
         self.options = options or OdometerOptions()
         self._sessions = sessions
-        self._order = [g.name for g in manifest.graphs]
         self.depth_source = depth_source
         self._k1 = manifest.imu_samples
         self._h, self._w = manifest.input_height, manifest.input_width
         self._R_bc = manifest.R_bc
         self._model_id = manifest.raw.get("model_id") or "|".join(g.sha256 for g in manifest.graphs)
+        workers = resolve_threads(self.options.threads) if self.options.parallel else 1
+        self._runner = GraphRunner(sessions, graph_levels(manifest), workers)
         self.reset()
 
     # ------------------------------------------------------------------ construction
@@ -408,8 +426,7 @@ class Odometer:
         env["imu"] = raw[None]
         env["imu_phi"] = np.concatenate([raw, age.phi.astype(np.float32)], axis=1)[None]
         env["rot_prior"] = age_relative_rotation(age.phi).astype(np.float32)[None]
-        for name in self._order:
-            env.update(self._sessions[name].run(env))
+        env = self._runner.run(env)
         pose_vec = np.concatenate([np.asarray(env[n], dtype=np.float64).reshape(-1) for n in self.manifest.pose_outputs])
         new_hidden = {s.input: env[s.output] for s in self.manifest.states}
         if not np.all(np.isfinite(pose_vec)) or not all(np.all(np.isfinite(h)) for h in new_hidden.values()):

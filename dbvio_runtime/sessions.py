@@ -1,20 +1,23 @@
-"""onnxruntime session adapter: build a session from verified bytes, check it, run it.
+"""onnxruntime session adapter: build a session from a verified graph, check it, run it.
 
 onnxruntime is imported here, lazily, so ``import dbvio_runtime`` stays fast and a machine
-without it can still read manifests.  Sessions are built from the very bytes whose sha256
-was checked (no second read of the file), with all graph optimisations on.
+without it can still read manifests.  Sessions are built from the sha256-checked file (or
+bytes), with all graph optimisations on -- or from the graph's cached optimised form
+(:mod:`dbvio_runtime.ort_cache`) with the passes off, which is the same graph for less memory.
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from .errors import ManifestError, ModelIntegrityError
-from .manifest import GraphSpec, check_session_io
+from .manifest import GraphSpec, Manifest, check_session_io
 
 DEFAULT_PROVIDERS = ("CPUExecutionProvider",)
 
@@ -27,16 +30,21 @@ def _ort() -> Any:
     return onnxruntime
 
 
-def session_options(threads: int | None = None, spin: bool = True) -> Any:
-    """ORT_ENABLE_ALL; ``threads`` caps intra-op threads (inter-op 1: the graphs are sequential).
+def session_options(threads: int | None = None, spin: bool = True, arena: bool = True,
+                    optimise: bool = True) -> Any:
+    """ORT_ENABLE_ALL; ``threads`` caps intra-op threads (inter-op 1: a graph is a chain).
 
     ``spin=False`` stops the session's idle worker threads from busy-waiting: every graph has
     its own pool, and on a 2-core CPU a pool spinning after its graph finished steals the
-    cores the next graph needs.
+    cores the next graph needs.  ``arena=False`` returns activation buffers to the system
+    after each run instead of keeping the high-water mark; ``optimise=False`` (for an already
+    optimised graph) skips the graph passes.
     """
     ort = _ort()
     so = ort.SessionOptions()
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.graph_optimization_level = (ort.GraphOptimizationLevel.ORT_ENABLE_ALL if optimise
+                                   else ort.GraphOptimizationLevel.ORT_DISABLE_ALL)
+    so.enable_cpu_mem_arena = bool(arena)
     so.log_severity_level = 3
     if threads is not None:
         if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
@@ -51,13 +59,14 @@ def session_options(threads: int | None = None, spin: bool = True) -> Any:
 class GraphSession:
     """One ONNX graph: ``run(feeds) -> {output name: array}`` with the manifest's names."""
 
-    def __init__(self, spec: GraphSpec, model_bytes: bytes, providers: Sequence[str] | None = None,
-                 threads: int | None = None, spin: bool = True):
+    def __init__(self, spec: GraphSpec, model: bytes | str | Path, providers: Sequence[str] | None = None,
+                 threads: int | None = None, spin: bool = True, arena: bool = True, optimise: bool = True):
         ort = _ort()
         self.spec = spec
         try:
             self.session = ort.InferenceSession(
-                model_bytes, sess_options=session_options(threads, spin),
+                model if isinstance(model, bytes) else str(model),
+                sess_options=session_options(threads, spin, arena, optimise),
                 providers=list(providers) if providers else list(DEFAULT_PROVIDERS),
             )
         except Exception as e:  # onnxruntime raises its own (Fail, InvalidGraph, ...) for bad files
@@ -73,3 +82,33 @@ class GraphSession:
         feeds = {n: env[n] for n in self.input_names}
         outs = self.session.run(self.output_names, feeds)
         return dict(zip(self.output_names, outs))
+
+
+def open_graph(manifest: Manifest, spec: GraphSpec, providers: Sequence[str] | None = None,
+               threads: int | None = None, spin: bool = True, arena: bool = True,
+               cache_dir: str | Path | None = None) -> GraphSession:
+    """A checked session for ``spec``: from its cached optimised form when ``cache_dir`` is set.
+
+    The source file's sha256 is checked first in every case.  Without a usable cache entry the
+    graph is optimised into the cache (then loaded from there); if the cache cannot be written
+    (read-only disk, full) the session is built from the source as without a cache, with a
+    warning.
+    """
+    source = manifest.verified_path(spec)
+    provs = tuple(providers) if providers else DEFAULT_PROVIDERS
+    if cache_dir is None:
+        return GraphSession(spec, source, provs, threads, spin, arena)
+    from .ort_cache import OptimizedGraphCache
+
+    cache = OptimizedGraphCache(cache_dir)
+    cached = cache.lookup(spec, provs)
+    if cached is None:
+        try:
+            cached = cache.build(spec, source, provs, session_options(threads, spin, arena))
+        except OSError as e:
+            warnings.warn(f"dbvio_runtime: optimised-graph cache {str(cache_dir)!r} unusable ({e}); "
+                          f"optimising {spec.name!r} at every load instead", RuntimeWarning, stacklevel=2)
+            return GraphSession(spec, source, provs, threads, spin, arena)
+        except Exception as e:  # onnxruntime refused the source graph itself
+            raise ModelIntegrityError(f"graph {spec.name!r}: {spec.file!r} is not a loadable ONNX graph: {e}") from e
+    return GraphSession(spec, cached, provs, threads, spin, arena, optimise=False)

@@ -4,12 +4,18 @@
 folder (own ``manifest.json``, ``precision: "int8"``) that ``Odometer.from_dir`` loads as is:
 
 * the convolutions of ``rgb_encoder``, ``depth_encoder``, ``visual_fusion`` -- ~all of
-  the FLOPs -- are quantised (the fusion's final linear projection stays fp32: quantising
-  f_v itself to 8 bits costs ~15 % relative error for no speed) with ``onnxruntime.quantization.quantize_static``: QDQ
-  format, per-channel symmetric int8 weights, uint8 activations, MinMax calibration over
-  the calibration frames (the fusion is calibrated on the fp32 encoders' outputs);
-* the inertial encoders and the LSTM branches are tiny, and the recurrent state would
-  accumulate quantisation error step after step, so they stay fp32 (copied).
+  the FLOPs -- are quantised with ``onnxruntime.quantization.quantize_static``: QDQ format,
+  per-channel symmetric int8 weights, uint8 activations, MinMax calibration over the
+  calibration frames (the fusion is calibrated on the fp32 encoders' outputs);
+* with ``dynamic=True`` (the default) the matrix products of the remaining graphs -- the
+  fusion's final projection (67 MB of fp32 weights in the paper config), the inertial
+  encoders and the LSTM/CMF/head weights of the decoder branches -- get int8 weights and
+  dynamically quantised activations (``quantize_dynamic``; onnxruntime fuses them into
+  ``DynamicQuantizeMatMul``).  At batch 1 these graphs are bound by reading their weights,
+  so a quarter of the bytes is most of their time.  Their outputs, the recurrent state
+  included, stay fp32; the accuracy cost over long streams is measured on held-out
+  sequences (``benchmarks/int8_accuracy.py``, the demo's int8 row).  ``dynamic=False`` keeps
+  them fp32 (copied), as the first int8 variant did.
 
 Calibration inputs: ``calibration`` is None (synthetic frames: smooth random textures
 moved by a few pixels between the two frames of a pair, smooth positive depth), or an
@@ -82,7 +88,26 @@ class _Reader:
         return next(self._it, None)
 
 
-def export_int8(fp32_dir: str | Path, doc: dict[str, Any], calibration: Iterable[Any] | None = None) -> Path:
+def _dynamic_matmuls(src: Path, dst: Path) -> bool:
+    """Int8 weights + dynamic activations for every MatMul/Gemm with a constant weight; False if none."""
+    import onnx
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    model = onnx.load(str(src))
+    consts = {i.name for i in model.graph.initializer}
+    if not any(n.op_type in ("MatMul", "Gemm") and len(n.input) > 1 and n.input[1] in consts for n in model.graph.node):
+        return False
+    quantize_dynamic(str(src), str(dst), op_types_to_quantize=["MatMul", "Gemm"], weight_type=QuantType.QInt8,
+                     per_channel=False)
+    return True
+
+
+DYNAMIC_ENTRY = {"method": "onnxruntime quantize_dynamic", "ops": ["MatMul", "Gemm"], "weights": "int8 per tensor",
+                 "activations": "uint8, scale computed per run"}
+
+
+def export_int8(fp32_dir: str | Path, doc: dict[str, Any], calibration: Iterable[Any] | None = None,
+                dynamic: bool = True) -> Path:
     """Write ``fp32_dir/int8/`` (see the module docstring); returns that folder."""
     import onnxruntime as ort
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
@@ -126,21 +151,32 @@ def export_int8(fp32_dir: str | Path, doc: dict[str, Any], calibration: Iterable
         for g in m.graphs:
             src = m.graph_path(g)
             old = next(e for e in doc["graphs"] if e["name"] == g.name)
+            dst = out / f"{g.name}_int8.onnx"
+            pre = Path(tmp) / f"{g.name}_pre.onnx"
+            quantisation: dict[str, Any] = {}
             if g.name in QUANTISED:
-                dst = out / f"{g.name}_int8.onnx"
-                pre = Path(tmp) / f"{g.name}_pre.onnx"
+                static = Path(tmp) / f"{g.name}_static.onnx"
                 quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
-                quantize_static(str(pre), str(dst), _Reader(feeds[g.name]), quant_format=QuantFormat.QDQ,
-                                per_channel=True, op_types_to_quantize=["Conv"], activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                                calibrate_method=CalibrationMethod.MinMax)
-                entry = _graph_entry(g.name, dst, out, old.get("exporter", ""), precision="int8")
-                entry["quantisation"] = {"method": "onnxruntime quantize_static", "format": "QDQ",
-                                         "per_channel": True, "weights": "int8", "activations": "uint8",
-                                         "calibration": "MinMax", "calibration_batches": len(batches)}
-            else:
+                quantize_static(str(pre), str(static), _Reader(feeds[g.name]), quant_format=QuantFormat.QDQ,
+                                per_channel=True, op_types_to_quantize=["Conv"], activation_type=QuantType.QUInt8,
+                                weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax)
+                quantisation["static"] = {"method": "onnxruntime quantize_static", "ops": ["Conv"], "format": "QDQ",
+                                          "per_channel": True, "weights": "int8", "activations": "uint8",
+                                          "calibration": "MinMax", "calibration_batches": len(batches)}
+                if not (dynamic and _dynamic_matmuls(static, dst)):
+                    shutil.copyfile(static, dst)
+                elif dynamic:
+                    quantisation["dynamic"] = dict(DYNAMIC_ENTRY)
+            elif dynamic:
+                quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
+                if _dynamic_matmuls(pre, dst):
+                    quantisation["dynamic"] = dict(DYNAMIC_ENTRY)
+            if not quantisation:
                 dst = out / src.name
                 shutil.copyfile(src, dst)
-                entry = _graph_entry(g.name, dst, out, old.get("exporter", ""), precision="fp32")
+            entry = _graph_entry(g.name, dst, out, old.get("exporter", ""), precision="int8" if quantisation else "fp32")
+            if quantisation:
+                entry["quantisation"] = quantisation
             graphs.append(entry)
     new_doc["graphs"] = graphs
     new_doc["fp32_model_id"] = doc.get("model_id")

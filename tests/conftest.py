@@ -10,6 +10,20 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _graph_cache(tmp_path_factory):
+    """The runtime's optimised-graph cache lives in the session's tmp folder, not in ~/.cache."""
+    import os
+
+    old = os.environ.get("DBVIO_CACHE_DIR")
+    os.environ["DBVIO_CACHE_DIR"] = str(tmp_path_factory.mktemp("ort_cache"))
+    yield
+    if old is None:
+        os.environ.pop("DBVIO_CACHE_DIR", None)
+    else:
+        os.environ["DBVIO_CACHE_DIR"] = old
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     if not SHARED_DATA.is_dir():

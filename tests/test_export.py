@@ -119,10 +119,14 @@ def test_int8_variant_is_close_to_fp32(full, tmp_path):
     m8 = Manifest.load(out)
     assert m8.precision == "int8"
     prec = {g.name: g.precision for g in m8.graphs}
-    assert prec["rgb_encoder"] == prec["depth_encoder"] == prec["visual_fusion"] == "int8"
-    assert prec["branch_rot"] == prec["inertial_raw"] == "fp32"
+    assert set(prec.values()) == {"int8"}  # convs static QDQ, matrix products dynamic
     ops = {n.op_type for n in onnx.load(str(out / m8.graph("rgb_encoder").file)).graph.node}
     assert "QuantizeLinear" in ops and "DequantizeLinear" in ops
+    for name in ("branch_rot", "inertial_raw", "visual_fusion"):
+        ops = {n.op_type for n in onnx.load(str(out / m8.graph(name).file)).graph.node}
+        assert {"MatMulInteger", "DynamicQuantizeLinear"} <= ops, name
+    entry = next(g for g in json.loads((out / "manifest.json").read_text())["graphs"] if g["name"] == "visual_fusion")
+    assert set(entry["quantisation"]) == {"static", "dynamic"}
 
     def run(folder, m, names):
         s = {n: ort.InferenceSession(str(folder / m.graph(n).file), providers=["CPUExecutionProvider"])
@@ -149,9 +153,36 @@ def test_int8_variant_is_close_to_fp32(full, tmp_path):
     m = v32.mean(0)
     assert rel(v32 - m, v8 - m) <= 0.20
     assert np.corrcoef((v32 - m).ravel(), (v8 - m).ravel())[0, 1] >= 0.97
+    # the decoder branch with int8 weights: CMF + 2 LSTM layers + head, ~8 matrix products in
+    # a chain; one per-tensor int8 product costs ~0.2-1 % relative error, so sqrt(8) * 1 % ~ 3 %:
+    # 5 % is the bound on the new recurrent state (measured ~0.5 %).  The pose output of this
+    # random model is the AGE prior plus a zero-initialised residual head, so it is not compared.
+    b32 = ort.InferenceSession(str(fp32 / Manifest.load(fp32).graph("branch_rot").file), providers=["CPUExecutionProvider"])
+    b8 = ort.InferenceSession(str(out / m8.graph("branch_rot").file), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(4)
+    feeds = {i.name: rng.standard_normal([d if isinstance(d, int) else 4 for d in i.shape]).astype(np.float32)
+             for i in b32.get_inputs()}
+    names = [o.name for o in b32.get_outputs()]
+    state = [(n, a, b) for n, a, b in zip(names, b32.run(None, feeds), b8.run(None, feeds)) if n.startswith(("h_", "c_"))]
+    assert len(state) == 2
+    for name, a, b in state:
+        assert np.linalg.norm(a) > 1.0 and rel(a, b) <= 0.05, name
     # and the int8 folder runs in the odometer
     res = run_odometer(Odometer.from_dir(out, threads=1), make_stream(6, seed=8), R0)
     assert all(np.all(np.isfinite(r.pose)) for r in res)
+
+
+def test_int8_without_dynamic_keeps_the_small_graphs_fp32(full, tmp_path):
+    import shutil
+
+    from export.quantize import export_int8
+
+    fp32 = tmp_path / "m"
+    shutil.copytree(full[1], fp32)
+    out = export_int8(fp32, json.loads((fp32 / "manifest.json").read_text()), dynamic=False)
+    prec = {g.name: g.precision for g in Manifest.load(out).graphs}
+    assert prec["rgb_encoder"] == prec["visual_fusion"] == "int8"
+    assert prec["branch_rot"] == prec["inertial_raw"] == "fp32"
 
 
 def test_torchscript_export_matches(full, tmp_path):

@@ -120,15 +120,24 @@ def test_trajectory_files_round_trip(full, tmp_path):
 
 
 def test_session_thread_policy(full):
-    """Conv graphs get ``threads``; the small graphs ``small_graph_threads``; spinning is off by default."""
+    """Parallel (default): the two encoders one thread each beside each other, the fusion all
+    threads, small graphs 1.  Sequential: conv graphs ``threads``, small ``small_graph_threads``."""
     from dbvio_runtime.odometer import CONV_GRAPHS
 
+    def threads_of(odo):
+        return {n: s.session.get_session_options().intra_op_num_threads for n, s in odo._sessions.items()}
+
     odo = Odometer.from_dir(full[1], options=OdometerOptions(threads=2))
-    for name, s in odo._sessions.items():
-        so = s.session.get_session_options()
-        assert so.intra_op_num_threads == (2 if name in CONV_GRAPHS else 1), name
-        assert so.get_session_config_entry("session.intra_op.allow_spinning") == "0"
-    legacy = Odometer.from_dir(full[1], options=OdometerOptions(threads=2, small_graph_threads=None, spin=True))
-    assert all(s.session.get_session_options().intra_op_num_threads == 2 for s in legacy._sessions.values())
+    assert threads_of(odo) == {"rgb_encoder": 1, "depth_encoder": 1, "visual_fusion": 2, "inertial_raw": 1,
+                               "inertial_age": 1, "branch_rot": 1, "branch_trans": 1}
+    assert odo._runner.workers == 2
+    assert all(s.session.get_session_options().get_session_config_entry("session.intra_op.allow_spinning") == "0"
+               for s in odo._sessions.values())
+    seq = Odometer.from_dir(full[1], options=OdometerOptions(threads=2, parallel=False))
+    assert threads_of(seq) == {n: (2 if n in CONV_GRAPHS else 1) for n in seq._sessions}
+    assert seq._runner.workers == 1
+    legacy = Odometer.from_dir(full[1], options=OdometerOptions(threads=2, small_graph_threads=None, spin=True,
+                                                                parallel=False))
+    assert set(threads_of(legacy).values()) == {2}
     with pytest.raises(InputError, match="small_graph_threads"):
         OdometerOptions(small_graph_threads=0)

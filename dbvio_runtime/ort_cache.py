@@ -1,0 +1,105 @@
+"""On-disk cache of onnxruntime-optimised graphs: optimise once per machine, then load lean.
+
+Why: with ``ORT_ENABLE_ALL`` onnxruntime re-runs its graph passes at every session start, and
+its NCHWc layout pass (the one that makes the conv encoders fast on x86) keeps the original
+and the re-ordered weights alive.  Measured on the paper-size model (``benchmarks/run.py``):
+the 56 MB RGB encoder costs +207 MB RSS when optimised at load, +65 MB when its optimised
+form is loaded with the passes off, at the same speed.
+
+An optimised file is specific to the onnxruntime version and the CPU (the NCHWc block width
+follows the vector width), so its key holds those and the source graph's sha256.  Entries are
+written atomically with a sidecar recording their own sha256; a file that no longer matches
+its sidecar (truncated, edited) is rebuilt, never loaded.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from .manifest import GraphSpec, sha256_file
+
+#: environment variable naming the cache folder (default: ``$XDG_CACHE_HOME/dbvio/ort`` or ``~/.cache/dbvio/ort``)
+CACHE_ENV = "DBVIO_CACHE_DIR"
+
+
+def default_cache_dir() -> Path:
+    if os.environ.get(CACHE_ENV):
+        return Path(os.environ[CACHE_ENV])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "dbvio" / "ort"
+
+
+def cpu_signature() -> str:
+    """Architecture plus the CPU feature flags (Linux: /proc/cpuinfo), which decide the kernels."""
+    flags = ""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith(("flags", "Features")):
+                    flags = " ".join(sorted(line.split(":", 1)[1].split()))
+                    break
+    except OSError:
+        flags = platform.processor()
+    return f"{platform.machine()}|{flags}"
+
+
+def cache_key(spec: GraphSpec, providers: Sequence[str]) -> str:
+    import onnxruntime as ort
+
+    doc = {"source_sha256": spec.sha256, "onnxruntime": ort.__version__, "cpu": cpu_signature(),
+           "providers": list(providers), "level": "ORT_ENABLE_ALL"}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
+class OptimizedGraphCache:
+    """``path_for(spec, source, providers)``: the optimised graph's file, built on first use."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+
+    def _entry(self, spec: GraphSpec, providers: Sequence[str]) -> tuple[Path, Path]:
+        key = cache_key(spec, providers)
+        f = self.root / f"{spec.name}-{key[:24]}.onnx"
+        return f, f.with_suffix(".json")
+
+    def lookup(self, spec: GraphSpec, providers: Sequence[str]) -> Path | None:
+        """The cached file if present and intact, else None."""
+        f, meta = self._entry(spec, providers)
+        try:
+            doc = json.loads(meta.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return None
+        if not f.is_file() or doc.get("source_sha256") != spec.sha256 or doc.get("sha256") != sha256_file(f):
+            return None
+        return f
+
+    def build(self, spec: GraphSpec, source: Path, providers: Sequence[str], options: Any) -> Path:
+        """Optimise ``source`` with ``options`` (ORT_ENABLE_ALL) into the cache; returns the file."""
+        import onnxruntime as ort
+
+        f, meta = self._entry(spec, providers)
+        self.root.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{spec.name}-", suffix=".onnx", dir=self.root)
+        os.close(fd)
+        try:
+            options.optimized_model_filepath = tmp
+            ort.InferenceSession(str(source), sess_options=options, providers=list(providers))
+            digest = sha256_file(tmp)
+            os.replace(tmp, f)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        doc = {"graph": spec.name, "source_sha256": spec.sha256, "sha256": digest, "onnxruntime": ort.__version__,
+               "cpu": cpu_signature(), "providers": list(providers)}
+        fd, tmp_meta = tempfile.mkstemp(prefix=f".{spec.name}-", suffix=".json", dir=self.root)
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            json.dump(doc, fh, indent=1)
+        os.replace(tmp_meta, meta)
+        return f
