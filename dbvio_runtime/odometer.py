@@ -65,6 +65,9 @@ from .manifest import Manifest
 from .preprocess import check_depth_map, preprocess_depth, preprocess_rgb
 from .schedule import CONV_GRAPHS, GraphRunner, graph_levels, resolve_threads, thread_plan
 
+#: private keys of the step environment: what the preparation functions computed for the commit
+_NEW_RGB, _NEW_DEPTH, _AGE = "_new_rgb", "_new_depth", "_age_window"
+
 __all__ = ["CONV_GRAPHS", "Odometer", "OdometerOptions", "OdometerState", "StepResult", "load_sessions"]
 
 
@@ -96,8 +99,9 @@ class OdometerOptions:
     #: let idle onnxruntime workers busy-wait after their graph (see sessions.session_options);
     #: off by default: on 2 cores it cut the paper-size int8 step from ~165-197 ms to ~56-71 ms
     spin: bool = False
-    #: onnxruntime's per-session memory arena (keeps each graph's activation high-water mark)
-    memory_arena: bool = False
+    #: activation memory: "shared" (one onnxruntime arena for all graphs: lowest, flat RSS),
+    #: "session" (onnxruntime's default: an arena per graph) or "off" (see sessions.session_options)
+    memory_arena: str = "shared"
     #: folder of optimised graphs (see dbvio_runtime.ort_cache): "auto" = $DBVIO_CACHE_DIR or
     #: ~/.cache/dbvio/ort; None = optimise at every load (more memory, slower start)
     graph_cache: str | Path | None = "auto"
@@ -128,6 +132,8 @@ class OdometerOptions:
         return Path(self.graph_cache)
 
     def __post_init__(self) -> None:
+        if self.memory_arena not in ("shared", "session", "off"):
+            raise InputError(f"OdometerOptions.memory_arena must be 'shared', 'session' or 'off', got {self.memory_arena!r}")
         if not isinstance(self.graph_cache, (str, Path, type(None))):
             raise InputError(f"OdometerOptions.graph_cache must be a folder, 'auto' or None, got {self.graph_cache!r}")
         for name in ("threads", "small_graph_threads"):
@@ -414,19 +420,40 @@ class Odometer:
             raise ImuWindowError(f"imu: a {gaps.max():.4f} s gap between samples inside [{t_prev:.6f}, {t:.6f}] s "
                                  f"exceeds max_imu_gap_s {self.options.max_imu_gap_s}")
 
-        rgb = preprocess_rgb(frame_a, self._h, self._w)
-        depth_in = self._depth_input(frame_a, depth)
-        age = self._age.peek(window)  # committed below, after inference succeeded
-
-        env: dict[str, NDArray[np.float32]] = dict(self._hidden)
-        env["rgb_pair"] = np.concatenate([self._prev_rgb, rgb], axis=0)[None]
-        if depth_in is not None:
-            env["depth_pair"] = np.concatenate([self._prev_depth, depth_in], axis=0)[None]
+        if self.manifest.depth_required:  # validate before any graph runs
+            if depth is not None:
+                depth = check_depth_map(_asarray(depth, "depth"))
+                if depth.shape[:2] != frame_a.shape[:2]:
+                    raise InputError(f"depth: shape {depth.shape} differs from the frame's {frame_a.shape[:2]}")
+            elif self.depth_source is None:
+                raise InputError("this model uses depth (DGF): pass depth= (metres) or give the odometer a depth_source")
         raw = window[:, 1:7].astype(np.float32)
+        prev_rgb, prev_depth = self._prev_rgb, self._prev_depth
+
+        # each input is prepared in the worker of the graph that reads it (schedule.GraphRunner)
+        def rgb_input() -> dict[str, Any]:
+            rgb = preprocess_rgb(frame_a, self._h, self._w)
+            return {"rgb_pair": np.concatenate([prev_rgb, rgb], axis=0)[None], _NEW_RGB: rgb}
+
+        def depth_input() -> dict[str, Any]:
+            d = self._depth_input(frame_a, depth)
+            return {"depth_pair": np.concatenate([prev_depth, d], axis=0)[None], _NEW_DEPTH: d}
+
+        def age_input() -> dict[str, Any]:
+            age = self._age.peek(window)  # committed below, after inference succeeded
+            return {"imu_phi": np.concatenate([raw, age.phi.astype(np.float32)], axis=1)[None],
+                    "rot_prior": age_relative_rotation(age.phi).astype(np.float32)[None], _AGE: age}
+
+        env: dict[str, Any] = dict(self._hidden)
         env["imu"] = raw[None]
-        env["imu_phi"] = np.concatenate([raw, age.phi.astype(np.float32)], axis=1)[None]
-        env["rot_prior"] = age_relative_rotation(age.phi).astype(np.float32)[None]
-        env = self._runner.run(env)
+        prepare = {"rgb_encoder": rgb_input, "inertial_age": age_input}
+        if self.manifest.depth_required:
+            prepare["depth_encoder"] = depth_input
+        missing = [g for g in prepare if g not in self._sessions]
+        for g in missing:  # a model without that graph: prepare its inputs up front
+            env.update(prepare.pop(g)())
+        env = self._runner.run(env, prepare)
+        rgb, depth_in, age = env[_NEW_RGB], env.get(_NEW_DEPTH), env[_AGE]
         pose_vec = np.concatenate([np.asarray(env[n], dtype=np.float64).reshape(-1) for n in self.manifest.pose_outputs])
         new_hidden = {s.input: env[s.output] for s in self.manifest.states}
         if not np.all(np.isfinite(pose_vec)) or not all(np.all(np.isfinite(h)) for h in new_hidden.values()):

@@ -16,7 +16,7 @@ from __future__ import annotations
 import itertools
 import os
 import weakref
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Protocol
 
@@ -28,11 +28,13 @@ from .manifest import RUNTIME_INPUTS, Manifest
 #: the graphs that carry the step's FLOPs; every other graph is small (memory- or latency-bound)
 CONV_GRAPHS = ("rgb_encoder", "depth_encoder", "visual_fusion")
 
-Env = Mapping[str, NDArray[np.float32]]
+Env = Mapping[str, Any]
+#: a graph's own pre-processing: called in the worker right before the graph, returns more inputs
+Prepare = Callable[[], Mapping[str, Any]]
 
 
 class Runnable(Protocol):
-    def run(self, env: Env) -> dict[str, NDArray[np.float32]]: ...
+    def run(self, env: Env) -> dict[str, NDArray[np.float32]]: ...  # noqa: E704
 
 
 def graph_levels(manifest: Manifest) -> tuple[tuple[str, ...], ...]:
@@ -109,25 +111,37 @@ class GraphRunner:
             self._pool = ThreadPoolExecutor(max_workers=self.workers - 1, thread_name_prefix="dbvio-graph")
             self._finalizer = weakref.finalize(self, self._pool.shutdown, wait=False)
 
-    def run(self, env: Env) -> dict[str, NDArray[np.float32]]:
-        """``env`` plus every graph's outputs (``env`` itself is not modified)."""
+    def run(self, env: Env, prepare: Mapping[str, Prepare] | None = None) -> dict[str, Any]:
+        """``env`` plus every graph's outputs (``env`` itself is not modified).
+
+        ``prepare[name]()``, if given, runs in the worker that runs graph ``name``, just before
+        it, and returns more inputs (pre-processing that only that graph needs, so it overlaps
+        the other graphs of the level); everything it returns is also in the result.
+        """
         out = dict(env)
+        prepare = prepare or {}
         for level in self.levels:
             if self._pool is None or len(level) == 1:
                 for name in level:
-                    out.update(self._sessions[name].run(out))
+                    out.update(self._run_one(name, out, prepare))
                 continue
-            out.update(self._run_level(level, out))
+            out.update(self._run_level(level, out, prepare))
         return out
 
-    def _run_level(self, level: tuple[str, ...], env: Env) -> dict[str, NDArray[np.float32]]:
+    def _run_one(self, name: str, env: Env, prepare: Mapping[str, Prepare]) -> dict[str, Any]:
+        if name not in prepare:
+            return self._sessions[name].run(env)
+        extra = dict(prepare[name]())
+        return {**extra, **self._sessions[name].run({**env, **extra})}
+
+    def _run_level(self, level: tuple[str, ...], env: Env, prepare: Mapping[str, Prepare]) -> dict[str, Any]:
         assert self._pool is not None
         counter = itertools.count()  # next() on it is atomic under the GIL
         results: dict[str, dict[str, Any]] = {}
 
         def worker() -> None:
             while (i := next(counter)) < len(level):
-                results[level[i]] = self._sessions[level[i]].run(env)
+                results[level[i]] = self._run_one(level[i], env, prepare)
 
         helpers = [self._pool.submit(worker) for _ in range(min(self.workers, len(level)) - 1)]
         error: BaseException | None = None
@@ -142,7 +156,7 @@ class GraphRunner:
                 error = error or e
         if error is not None:
             raise error
-        merged: dict[str, NDArray[np.float32]] = {}
+        merged: dict[str, Any] = {}
         for name in level:
             merged.update(results[name])
         return merged

@@ -8,6 +8,7 @@ bytes), with all graph optimisations on -- or from the graph's cached optimised 
 
 from __future__ import annotations
 
+import threading
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -30,21 +31,55 @@ def _ort() -> Any:
     return onnxruntime
 
 
-def session_options(threads: int | None = None, spin: bool = True, arena: bool = True,
+#: how sessions get activation memory (``OdometerOptions.memory_arena``)
+ARENA_MODES = ("shared", "session", "off")
+_shared_arena_lock = threading.Lock()
+_shared_arena_ready = False
+
+
+def _register_shared_arena() -> None:
+    """One CPU arena in onnxruntime's process environment for every session that opts in.
+
+    Why: per-session arenas each keep their graph's activation high-water mark (the sum over
+    seven graphs), and no arena at all lets glibc fragment the large per-run buffers (RSS
+    wandered by ~70 MB over 300 paper-size steps).  One shared arena that grows by exactly
+    what is requested holds the largest working set once and stays flat (measured in
+    ``benchmarks/run.py``'s soaks).  Registration is process-wide; done once.
+    """
+    global _shared_arena_ready
+    with _shared_arena_lock:
+        if _shared_arena_ready:
+            return
+        ort = _ort()
+        info = ort.OrtMemoryInfo("Cpu", ort.OrtAllocatorType.ORT_ARENA_ALLOCATOR, 0, ort.OrtMemType.DEFAULT)
+        try:  # max_mem 0 = unlimited, extend strategy 1 = kSameAsRequested
+            ort.create_and_register_allocator(info, ort.OrtArenaCfg(0, 1, -1, -1))
+        except Exception as e:  # the host application registered one already: share it
+            if "already" not in str(e).lower():
+                raise
+        _shared_arena_ready = True
+
+
+def session_options(threads: int | None = None, spin: bool = True, arena: str = "shared",
                     optimise: bool = True) -> Any:
     """ORT_ENABLE_ALL; ``threads`` caps intra-op threads (inter-op 1: a graph is a chain).
 
     ``spin=False`` stops the session's idle worker threads from busy-waiting: every graph has
     its own pool, and on a 2-core CPU a pool spinning after its graph finished steals the
-    cores the next graph needs.  ``arena=False`` returns activation buffers to the system
-    after each run instead of keeping the high-water mark; ``optimise=False`` (for an already
-    optimised graph) skips the graph passes.
+    cores the next graph needs.  ``arena``: ``"shared"`` (one process-wide arena, see
+    :func:`_register_shared_arena`), ``"session"`` (onnxruntime's default, one per session) or
+    ``"off"``; ``optimise=False`` (for an already optimised graph) skips the graph passes.
     """
+    if arena not in ARENA_MODES:
+        raise ValueError(f"arena must be one of {ARENA_MODES}, got {arena!r}")
     ort = _ort()
     so = ort.SessionOptions()
     so.graph_optimization_level = (ort.GraphOptimizationLevel.ORT_ENABLE_ALL if optimise
                                    else ort.GraphOptimizationLevel.ORT_DISABLE_ALL)
-    so.enable_cpu_mem_arena = bool(arena)
+    so.enable_cpu_mem_arena = arena != "off"
+    if arena == "shared":
+        _register_shared_arena()
+        so.add_session_config_entry("session.use_env_allocators", "1")
     so.log_severity_level = 3
     if threads is not None:
         if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
@@ -60,7 +95,7 @@ class GraphSession:
     """One ONNX graph: ``run(feeds) -> {output name: array}`` with the manifest's names."""
 
     def __init__(self, spec: GraphSpec, model: bytes | str | Path, providers: Sequence[str] | None = None,
-                 threads: int | None = None, spin: bool = True, arena: bool = True, optimise: bool = True):
+                 threads: int | None = None, spin: bool = True, arena: str = "shared", optimise: bool = True):
         ort = _ort()
         self.spec = spec
         try:
@@ -85,7 +120,7 @@ class GraphSession:
 
 
 def open_graph(manifest: Manifest, spec: GraphSpec, providers: Sequence[str] | None = None,
-               threads: int | None = None, spin: bool = True, arena: bool = True,
+               threads: int | None = None, spin: bool = True, arena: str = "shared",
                cache_dir: str | Path | None = None) -> GraphSession:
     """A checked session for ``spec``: from its cached optimised form when ``cache_dir`` is set.
 

@@ -141,3 +141,23 @@ def test_session_thread_policy(full):
     assert set(threads_of(legacy).values()) == {2}
     with pytest.raises(InputError, match="small_graph_threads"):
         OdometerOptions(small_graph_threads=0)
+
+
+def test_memory_arena_modes_agree(full):
+    """The three activation-memory policies change where buffers live, never the numbers."""
+    stream = make_stream(8, seed=9)
+    outs = {}
+    for mode in ("shared", "session", "off"):
+        odo = Odometer.from_dir(full[1], options=OdometerOptions(threads=1, parallel=False, memory_arena=mode))
+        entry = odo._sessions["rgb_encoder"].session.get_session_options()
+        assert entry.enable_cpu_mem_arena == (mode != "off")
+        if mode == "shared":
+            assert entry.get_session_config_entry("session.use_env_allocators") == "1"
+        else:
+            with pytest.raises(RuntimeError):  # onnxruntime: no such entry
+                entry.get_session_config_entry("session.use_env_allocators")
+        outs[mode] = np.array([np.r_[r.rotvec, r.trans] for r in run_odometer(odo, stream, R0)])
+    np.testing.assert_array_equal(outs["shared"], outs["session"])
+    np.testing.assert_array_equal(outs["shared"], outs["off"])
+    with pytest.raises(InputError, match="memory_arena"):
+        OdometerOptions(memory_arena="big")
