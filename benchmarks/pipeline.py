@@ -105,6 +105,11 @@ class TimedOdometer:
         for s in self.sessions.values():
             s.intervals.clear()
 
+    def covered_median_ms(self, names: list[str]) -> float:
+        """Median over steps of the wall time during which at least one of ``names`` ran."""
+        per_step = zip(*(self.sessions[n].intervals for n in names))
+        return float(np.median([covered_s(list(iv)) for iv in per_step])) * 1e3
+
     def breakdown(self) -> dict[str, Any]:
         """Step and per-graph statistics over the recorded steps; glue = step - time covered by graphs."""
         steps = np.asarray(self.step_times_s)

@@ -127,7 +127,8 @@ def bench_config(name: str, args: argparse.Namespace, peak_gflops: float) -> dic
                             "fraction_of_peak": round(gflops / peak_gflops, 3)}
     enc = [g for g in ("rgb_encoder", "depth_encoder") if g in graph_eff]
     enc_flops = sum(prof.flops[g] for g in enc)
-    enc_ms = sum(bd["ort_fp32"]["graphs"][g]["median_ms"] for g in enc)
+    # the encoders may run side by side (one core each): their FLOPs over the wall time they covered
+    enc_ms = odos["ort_fp32"].covered_median_ms(enc) if enc else 0.0
     res: dict[str, Any] = {
         "config": name, "input_hw": [model.cfg.height, model.cfg.width], "width_mult": model.cfg.width_mult,
         "params_step": prof.params_step, "gflop_step": round(flops / 1e9, 4),

@@ -217,6 +217,7 @@ def test_cli_exports_a_checkpoint(tmp_path):
     doc = json.loads((out / "manifest.json").read_text())
     assert doc["variants"] == {"int8": "int8/manifest.json"} and len(doc["torchscript"]) == len(m.graphs)
     assert Manifest.load(out / "int8").precision == "int8"
+    assert Manifest.load(out / "int8").graph("branch_rot").precision == "int8"  # dynamic by default
     assert all((out / e["file"]).is_file() for e in doc["torchscript"])
     assert m.meta["dataset"] == "unit" and m.meta["metrics"] == {"t_rel_pct": 1.5}
     assert [g.name for g in m.graphs] == ["rgb_encoder", "visual_fusion", "inertial_raw", "inertial_age",
