@@ -52,11 +52,9 @@ def _register_shared_arena() -> None:
             return
         ort = _ort()
         info = ort.OrtMemoryInfo("Cpu", ort.OrtAllocatorType.ORT_ARENA_ALLOCATOR, 0, ort.OrtMemType.DEFAULT)
-        try:  # max_mem 0 = unlimited, extend strategy 1 = kSameAsRequested
-            ort.create_and_register_allocator(info, ort.OrtArenaCfg(0, 1, -1, -1))
-        except Exception as e:  # the host application registered one already: share it
-            if "already" not in str(e).lower():
-                raise
+        # max_mem 0 = unlimited, extend strategy 1 = kSameAsRequested (onnxruntime accepts a
+        # second registration in the process, e.g. by the host application, without error)
+        ort.create_and_register_allocator(info, ort.OrtArenaCfg(0, 1, -1, -1))
         _shared_arena_ready = True
 
 

@@ -245,6 +245,23 @@ def test_rotation_prior_matches_the_runtime_numpy_definition():
     np.testing.assert_allclose(ours, age_relative_rotation(phi), atol=1e-9)
 
 
+def test_rotation_prior_is_float32_under_bf16_autocast():
+    """bf16 autocast must not round the AGE prior (it is as large as what the branch corrects)."""
+    model = DBVIO(ModelConfig(height=32, width=64, width_mult=0.125))
+    phi = torch.cumsum(torch.randn(4, 11, 3) * 0.02, 1)
+    ref = model.rotation_prior(phi)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = model.rotation_prior(phi)
+    assert got.dtype == torch.float32
+    torch.testing.assert_close(got, ref, rtol=0, atol=0)
+    # what the guard prevents: the same product in bf16 is off by far more than float32 rounding
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        from dbvio_train.geometry_torch import so3_exp, so3_log
+
+        raw = so3_log(so3_exp(phi[:, 0]).transpose(-1, -2) @ so3_exp(phi[:, -1])).float()
+    assert (raw - ref).abs().max() > 1e-4
+
+
 def test_rotation_branch_starts_at_the_age_prior():
     cfg = ModelConfig(height=32, width=64, width_mult=0.125, visual_dim=32, imu_dim=32, cmf_dim=16,
                       cmf_heads=2, hidden_size=16)

@@ -97,11 +97,16 @@ class DBVIO(nn.Module):
         """``phi (B,k+1,3) -> (B,3)``: the AGE relative rotation of the window (the rotation prior).
 
         The torch twin of :func:`dbvio_runtime.imu.age_relative_rotation` (tested against it).
+        At least float32 and outside autocast: under bf16 autocast the matrix product would round the
+        prior to 8 mantissa bits (~4e-3 relative, about the size of the correction the branch
+        learns); measured on the demo's stage 2 it cost r_rel 21.9 vs 2.1 deg/km.
         """
         if phi is None:
             raise InputError("phi (AGE attitude, (B, k+1, 3)) is required for the AGE rotation prior")
-        R0, R1 = so3_exp(phi[:, 0]), so3_exp(phi[:, -1])
-        return so3_log(R0.transpose(-1, -2) @ R1)
+        with torch.autocast(device_type=phi.device.type, enabled=False):
+            p = phi if phi.dtype == torch.float64 else phi.float()
+            R0, R1 = so3_exp(p[:, 0]), so3_exp(p[:, -1])
+            return so3_log(R0.transpose(-1, -2) @ R1)
 
     @property
     def uses_raw_inertial(self) -> bool:
