@@ -81,3 +81,15 @@ def test_dict_round_trip_and_lr_schedule():
     assert again == cfg
     s = StageConfig(name="x", lr_schedule=((0, 1e-4), (40, 5e-5), (80, 1e-5)))
     assert [s.lr_at_epoch(e) for e in (0, 39, 40, 79, 80, 200)] == [1e-4, 1e-4, 5e-5, 5e-5, 1e-5, 1e-5]
+
+
+def test_stage_bf16_switch_overrides_the_config():
+    """The demo trains stage 1 in bf16 (fast backward through the encoders) and the frozen stages in fp32."""
+    cfg = load_config(CONFIGS / "demo.toml")
+    assert cfg.amp_bf16 is True
+    assert [s.uses_bf16(cfg.amp_bf16) for s in cfg.stages] == [True, False, False]
+    d = cfg.to_dict()
+    assert [s["amp_bf16"] for s in d["stages"]] == [None, False, False]
+    d["stages"][0]["amp_bf16"] = "yes"
+    with pytest.raises(ConfigError, match="amp_bf16"):
+        TrainConfig.from_dict(d).validate()

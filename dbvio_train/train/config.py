@@ -91,8 +91,13 @@ class StageConfig:
     alpha: float = 100.0
     lambda1: float = 0.0
     lambda2: float = 0.0
+    #: bf16 autocast for this stage (None: the config's ``amp_bf16``).  It pays where the
+    #: backward runs through the encoders; a frozen-front-end stage can be faster in fp32
+    amp_bf16: bool | None = None
 
     def validate(self, where: str) -> None:
+        if self.amp_bf16 is not None and not isinstance(self.amp_bf16, bool):
+            raise ConfigError(f"{where}.amp_bf16 must be true, false or absent, got {self.amp_bf16!r}")
         if not self.name or not self.name.replace("_", "").replace("-", "").isalnum():
             raise ConfigError(f"{where}.name must be a non-empty identifier, got {self.name!r}")
         _choice(self.decoder, DECODERS, f"{where}.decoder")
@@ -113,6 +118,10 @@ class StageConfig:
         for k in ("alpha", "lambda1", "lambda2"):
             if getattr(self, k) < 0:
                 raise ConfigError(f"{where}.{k} must be >= 0")
+
+    def uses_bf16(self, default: bool) -> bool:
+        """Whether this stage trains under bf16 autocast (its own switch, else the config's)."""
+        return default if self.amp_bf16 is None else self.amp_bf16
 
     def lr_at_epoch(self, epoch: int) -> float:
         """Piecewise-constant learning rate of the stage at ``epoch`` (0-based)."""

@@ -387,7 +387,7 @@ def _run_stage(
         restore_rng_state(states[ctx.rank] if ctx.rank < len(states) else states[0])
     loss_fn = loss_cls(alpha=stage.alpha, lambda1=stage.lambda1, lambda2=stage.lambda2)
     device = next(model.parameters()).device
-    autocast = torch.autocast(device.type, dtype=torch.bfloat16) if cfg.amp_bf16 else nullcontext()
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16) if stage.uses_bf16(cfg.amp_bf16) else nullcontext()
     bar = None
     if progress and ctx.is_main:
         from tqdm.auto import tqdm
