@@ -373,16 +373,25 @@ class Odometer:
             raise InputError("R_world_cam0 is not a rotation (orthonormal, det +1)")
         return a
 
-    def _depth_input(self, frame: NDArray[np.uint8], depth: object) -> NDArray[np.float32] | None:
+    def _check_depth(self, frame: NDArray[np.uint8], depth: object) -> NDArray[np.float32] | None:
+        """The validated depth map (None: not needed, or the depth source will make it)."""
+        if not self.manifest.depth_required:
+            return None
+        if depth is None:
+            if self.depth_source is None:
+                raise InputError("this model uses depth (DGF): pass depth= (metres) or give the odometer a depth_source")
+            return None
+        d = check_depth_map(_asarray(depth, "depth"))
+        if d.shape[:2] != frame.shape[:2]:
+            raise InputError(f"depth: shape {d.shape} differs from the frame's {frame.shape[:2]}")
+        return d
+
+    def _depth_input(self, frame: NDArray[np.uint8], depth: NDArray[np.float32] | None) -> NDArray[np.float32] | None:
+        """Network depth input from a :meth:`_check_depth`-ed map, or from the depth source."""
         if not self.manifest.depth_required:
             return None
         if depth is not None:
-            d = check_depth_map(_asarray(depth, "depth"))
-            if d.shape[:2] != frame.shape[:2]:
-                raise InputError(f"depth: shape {d.shape} differs from the frame's {frame.shape[:2]}")
-            return preprocess_depth(d, self._h, self._w, self.manifest.depth_normalisation)
-        if self.depth_source is None:
-            raise InputError("this model uses depth (DGF): pass depth= (metres) or give the odometer a depth_source")
+            return preprocess_depth(depth, self._h, self._w, self.manifest.depth_normalisation)
         return self.depth_source(frame, self._h, self._w, self.manifest.depth_normalisation)
 
     # ------------------------------------------------------------------ step
@@ -420,13 +429,7 @@ class Odometer:
             raise ImuWindowError(f"imu: a {gaps.max():.4f} s gap between samples inside [{t_prev:.6f}, {t:.6f}] s "
                                  f"exceeds max_imu_gap_s {self.options.max_imu_gap_s}")
 
-        if self.manifest.depth_required:  # validate before any graph runs
-            if depth is not None:
-                depth = check_depth_map(_asarray(depth, "depth"))
-                if depth.shape[:2] != frame_a.shape[:2]:
-                    raise InputError(f"depth: shape {depth.shape} differs from the frame's {frame_a.shape[:2]}")
-            elif self.depth_source is None:
-                raise InputError("this model uses depth (DGF): pass depth= (metres) or give the odometer a depth_source")
+        depth_m = self._check_depth(frame_a, depth)  # validated before any graph runs
         raw = window[:, 1:7].astype(np.float32)
         prev_rgb, prev_depth = self._prev_rgb, self._prev_depth
 
@@ -436,7 +439,7 @@ class Odometer:
             return {"rgb_pair": np.concatenate([prev_rgb, rgb], axis=0)[None], _NEW_RGB: rgb}
 
         def depth_input() -> dict[str, Any]:
-            d = self._depth_input(frame_a, depth)
+            d = self._depth_input(frame_a, depth_m)
             return {"depth_pair": np.concatenate([prev_depth, d], axis=0)[None], _NEW_DEPTH: d}
 
         def age_input() -> dict[str, Any]:
@@ -483,7 +486,7 @@ class Odometer:
                 raise ImuWindowError("first frame: no IMU samples to align with gravity; pass R_world_cam0 or IMU")
             R0 = gravity_alignment(block[:, 4:7]) @ self._R_bc
         rgb = preprocess_rgb(frame, self._h, self._w)
-        depth_in = self._depth_input(frame, depth)
+        depth_in = self._depth_input(frame, self._check_depth(frame, depth))
         keep = int(np.searchsorted(block[:, 0], t, side="right")) - 1 if block.shape[0] else 0
         # commit
         self._imu_tail = block[max(keep, 0):].copy()
