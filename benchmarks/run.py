@@ -103,8 +103,9 @@ def bench_config(name: str, args: argparse.Namespace, peak_gflops: float) -> dic
     soak_first = _soak(model_dir, min(soak_steps, 20), args.soak_threads, graph_cache)
     soak = _soak(model_dir, soak_steps, args.soak_threads, graph_cache)
     soak_nocache = _soak(model_dir, min(soak_steps, 20), args.soak_threads, "none")
-    for s_ in (soak_first, soak, soak_nocache):
-        s_.pop("samples", None) if not args.keep_samples else None
+    if not args.keep_samples:
+        for s_ in (soak_first, soak, soak_nocache):
+            s_.pop("samples", None)
     variants = {"ort_fp32": (model_dir, True), "ort_int8": (model_dir / "int8", True),
                 "ort_fp32_sequential": (model_dir, False), "ort_int8_sequential": (model_dir / "int8", False)}
     odos = {k: TimedOdometer.load(d, threads=args.threads, parallel=par, graph_cache=graph_cache)

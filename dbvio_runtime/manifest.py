@@ -138,20 +138,6 @@ class Manifest:
         """The graph's file, checked to lie inside ``root`` (symlinks resolved)."""
         return safe_path(self.root, graph.file, graph.name)
 
-    def read_verified(self, graph: GraphSpec) -> bytes:
-        """The graph's bytes after the sha256 check (build the session from exactly these)."""
-        path = self.graph_path(graph)
-        try:
-            data = path.read_bytes()
-        except OSError as e:
-            raise ModelIntegrityError(f"graph {graph.name!r}: cannot read {graph.file!r}: {e}") from e
-        digest = hashlib.sha256(data).hexdigest()
-        if digest != graph.sha256:
-            raise ModelIntegrityError(
-                f"graph {graph.name!r}: sha256 of {graph.file!r} is {digest}, manifest says {graph.sha256}"
-            )
-        return data
-
     def verified_path(self, graph: GraphSpec) -> Path:
         """The graph's file after a streamed sha256 check (no copy of it is held in memory).
 

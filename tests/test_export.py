@@ -45,7 +45,7 @@ def test_every_graph_matches_its_torch_module(full):
     worst = {}
     for p in pieces:
         spec = m.graph(p.name)
-        sess = GraphSession(spec, m.read_verified(spec), threads=1)  # ORT_ENABLE_ALL
+        sess = GraphSession(spec, m.verified_path(spec), threads=1)  # ORT_ENABLE_ALL
         for batch, seed in ((1, 1), (5, 2)):
             ins = _random_inputs(p, batch, seed)
             with torch.no_grad():
