@@ -7,6 +7,10 @@ folder (own ``manifest.json``, ``precision: "int8"``) that ``Odometer.from_dir``
   the FLOPs -- are quantised with ``onnxruntime.quantization.quantize_static``: QDQ format,
   per-channel symmetric int8 weights, uint8 activations, MinMax calibration over the
   calibration frames (the fusion is calibrated on the fp32 encoders' outputs);
+* with ``conv_gemm=True`` (the default) the large ones among those convolutions are then
+  lowered to im2col + integer GEMM (:mod:`export.conv_gemm`): the same quantised arithmetic
+  on onnxruntime's QGEMM kernel, which uses AMX where the CPU has it (paper-size encoders
+  33.6 -> 24.1 ms on one core here).  The manifest lists the lowered convolutions;
 * with ``dynamic=True`` (the default) the matrix products of the remaining graphs -- the
   fusion's final projection (67 MB of fp32 weights in the paper config), the inertial
   encoders and the LSTM/CMF/head weights of the decoder branches -- get int8 weights and
@@ -106,8 +110,20 @@ DYNAMIC_ENTRY = {"method": "onnxruntime quantize_dynamic", "ops": ["MatMul", "Ge
                  "activations": "uint8, scale computed per run"}
 
 
+def _lower_convs(path: Path) -> list[str]:
+    """Lower the large QDQ convolutions of ``path`` in place (export.conv_gemm); their names."""
+    import onnx
+
+    from export.conv_gemm import lower_qdq_convs
+
+    model, lowered = lower_qdq_convs(onnx.load(str(path)))
+    if lowered:
+        onnx.save(model, str(path))
+    return lowered
+
+
 def export_int8(fp32_dir: str | Path, doc: dict[str, Any], calibration: Iterable[Any] | None = None,
-                dynamic: bool = True) -> Path:
+                dynamic: bool = True, conv_gemm: bool = True) -> Path:
     """Write ``fp32_dir/int8/`` (see the module docstring); returns that folder."""
     import onnxruntime as ort
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
@@ -163,6 +179,12 @@ def export_int8(fp32_dir: str | Path, doc: dict[str, Any], calibration: Iterable
                 quantisation["static"] = {"method": "onnxruntime quantize_static", "ops": ["Conv"], "format": "QDQ",
                                           "per_channel": True, "weights": "int8", "activations": "uint8",
                                           "calibration": "MinMax", "calibration_batches": len(batches)}
+                lowered = _lower_convs(static) if conv_gemm else []
+                if lowered:
+                    from export.conv_gemm import METHOD, MIN_IN_CHANNELS, MIN_MACS
+
+                    quantisation["conv_gemm"] = {"method": METHOD, "convs": lowered,
+                                                 "min_in_channels": MIN_IN_CHANNELS, "min_macs": MIN_MACS}
                 if not (dynamic and _dynamic_matmuls(static, dst)):
                     shutil.copyfile(static, dst)
                 elif dynamic:

@@ -14,7 +14,9 @@ module (the max abs difference is recorded as ``parity_max_abs``).
 ``--int8`` adds ``DIR/int8/``: a complete second model folder whose convolutions are statically
 quantised (QDQ, per-channel weights, calibrated on synthetic or given frames) and whose other
 matrix products (fusion projection, inertial encoders, decoder branches) get dynamic int8
-weights; ``--int8-static-only`` keeps those fp32 (see :mod:`export.quantize`).
+weights; ``--int8-static-only`` keeps those fp32.  The large int8 convolutions are lowered to
+im2col + integer GEMM (faster kernel, same arithmetic); ``--int8-qlinearconv`` keeps them QDQ
+``Conv`` (see :mod:`export.quantize`, :mod:`export.conv_gemm`).
 ``--torchscript`` adds ``DIR/torchscript/<graph>.pt`` (``torch.jit.trace`` of the same pieces).
 """
 
@@ -222,7 +224,7 @@ def _manifest_doc(model: Any, graphs: list[dict], pieces: list[GraphPiece], meta
 
 def export_model(model: Any, out_dir: str | Path, meta: dict[str, Any] | None = None, int8: bool = False,
                  calibration: Any = None, torchscript: bool = False, decoder: str | None = None,
-                 exporter: str = "auto", int8_dynamic: bool = True) -> Path:
+                 exporter: str = "auto", int8_dynamic: bool = True, int8_conv_gemm: bool = True) -> Path:
     """Export ``model`` (a ``DBVIO``) into ``out_dir``; returns the folder.
 
     ``meta`` is stored as the manifest's training metadata (dataset, commit, metrics...);
@@ -257,7 +259,7 @@ def export_model(model: Any, out_dir: str | Path, meta: dict[str, Any] | None = 
         if int8:
             from export.quantize import export_int8
 
-            int8_dir = export_int8(root, doc, calibration, dynamic=int8_dynamic)
+            int8_dir = export_int8(root, doc, calibration, dynamic=int8_dynamic, conv_gemm=int8_conv_gemm)
             doc["variants"] = {"int8": (int8_dir / MANIFEST_NAME).relative_to(root).as_posix()}
             _write_manifest(root, doc)
     finally:
@@ -306,6 +308,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="also write DIR/int8/ (static QDQ convolutions, dynamic int8 matrix products)")
     ap.add_argument("--int8-static-only", action="store_true",
                     help="with --int8: keep the matrix products of the small graphs fp32")
+    ap.add_argument("--int8-qlinearconv", action="store_true",
+                    help="with --int8: keep every int8 convolution a QDQ Conv (QLinearConv) instead of lowering the "
+                         "large ones to im2col + integer GEMM")
     ap.add_argument("--torchscript", action="store_true", help="also write DIR/torchscript/*.pt")
     ap.add_argument("--decoder", choices=("dual", "single"), default=None, help="default: the model's")
     ap.add_argument("--exporter", choices=("auto", "dynamo", "torchscript"), default="auto")
@@ -315,7 +320,8 @@ def main(argv: list[str] | None = None) -> int:
     meta = dict(ckpt.get("meta") or {})
     meta.setdefault("checkpoint", Path(args.checkpoint).name)
     root = export_model(model, args.out, meta=meta, int8=args.int8, torchscript=args.torchscript,
-                        decoder=args.decoder, exporter=args.exporter, int8_dynamic=not args.int8_static_only)
+                        decoder=args.decoder, exporter=args.exporter, int8_dynamic=not args.int8_static_only,
+                        int8_conv_gemm=not args.int8_qlinearconv)
     m = Manifest.load(root)
     print(f"wrote {root}: " + ", ".join(f"{g.name} ({g.exporter})" for g in m.graphs))
     return 0
