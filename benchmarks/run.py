@@ -59,6 +59,7 @@ def export_cached(name: str, cache: Path, quick: bool, seed: int = 0) -> tuple[A
 
     from dbvio_train.model import DBVIO
     from dbvio_train.model.config import ModelConfig
+    from export.quantize import export_int8
     from export.to_onnx import export_model
 
     cfg = getattr(ModelConfig, name)()
@@ -66,15 +67,31 @@ def export_cached(name: str, cache: Path, quick: bool, seed: int = 0) -> tuple[A
     model = DBVIO(cfg).eval()
     exporter = "torchscript" if quick else "auto"
     out = cache / f"{name}-{exporter}-s{seed}"
-    tag = {"bench_seed": seed, "bench_config": cfg.to_dict(), "bench_exporter": exporter}
-    mpath, qpath = out / "manifest.json", out / "int8" / "manifest.json"
-    if mpath.is_file() and qpath.is_file():
-        meta = json.loads(mpath.read_text()).get("meta", {})
+    tag = {"bench_seed": seed, "bench_config": cfg.to_dict(), "bench_exporter": exporter,
+           "bench_export_source": _export_source_digest()}
+    paths = [out / "manifest.json", out / "int8" / "manifest.json", out / QLINEARCONV / "manifest.json"]
+    if all(p.is_file() for p in paths):
+        meta = json.loads(paths[0].read_text()).get("meta", {})
         if all(meta.get(k) == v for k, v in tag.items()):
             return model, out, 0.0
     t0 = time.perf_counter()
     export_model(model, out, meta=tag, int8=True, exporter=exporter)
+    # the previous int8 scheme (every conv a QDQ Conv -> QLinearConv), timed beside the default
+    export_int8(out, json.loads(paths[0].read_text()), conv_gemm=False, dest=out / QLINEARCONV)
     return model, out, time.perf_counter() - t0
+
+
+QLINEARCONV = "int8_qlinearconv"
+
+
+def _export_source_digest() -> str:
+    """sha256 of the exporter's sources: a cached export made by other code is rebuilt."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for p in sorted((Path(__file__).resolve().parents[1] / "export").glob("*.py")):
+        h.update(p.read_bytes())
+    return h.hexdigest()[:16]
 
 
 def _soak(model_dir: Path, steps: int, threads: int, graph_cache: str | Path = "auto") -> dict:
@@ -107,6 +124,7 @@ def bench_config(name: str, args: argparse.Namespace, peak_gflops: float) -> dic
         for s_ in (soak_first, soak, soak_nocache):
             s_.pop("samples", None)
     variants = {"ort_fp32": (model_dir, True), "ort_int8": (model_dir / "int8", True),
+                "ort_int8_qlinearconv": (model_dir / QLINEARCONV, True),
                 "ort_fp32_sequential": (model_dir, False), "ort_int8_sequential": (model_dir / "int8", False)}
     odos = {k: TimedOdometer.load(d, threads=args.threads, parallel=par, graph_cache=graph_cache)
             for k, (d, par) in variants.items()}
@@ -143,7 +161,9 @@ def bench_config(name: str, args: argparse.Namespace, peak_gflops: float) -> dic
         "soak_no_graph_cache": soak_nocache,
         "ort_fp32_sequential_ms": round(med["ort_fp32_sequential"], 3),
         "ort_int8_sequential_ms": round(med["ort_int8_sequential"], 3),
+        "ort_int8_qlinearconv_ms": round(med["ort_int8_qlinearconv"], 3),
         "ratios": {
+            "qlinearconv_over_conv_gemm_int8": round(med["ort_int8_qlinearconv"] / med["ort_int8"], 3),
             "eager_over_ort_fp32": round(med["torch_eager"] / med["ort_fp32"], 3),
             "sequential_over_parallel_fp32": round(med["ort_fp32_sequential"] / med["ort_fp32"], 3),
             "sequential_over_parallel_int8": round(med["ort_int8_sequential"] / med["ort_int8"], 3),
@@ -225,6 +245,12 @@ def render_markdown(doc: dict[str, Any]) -> str:
         out.append(f"graph schedule (same run): sequential policy fp32 {c['ort_fp32_sequential_ms']:.1f} ms "
                    f"({r['sequential_over_parallel_fp32']:.2f}x the parallel step), int8 "
                    f"{c['ort_int8_sequential_ms']:.1f} ms ({r['sequential_over_parallel_int8']:.2f}x)  ")
+        q = c["breakdown"]["ort_int8_qlinearconv"]["graphs"]
+        enc = ", ".join(f"{g} {q[g]['median_ms']:.1f} vs {i8['graphs'][g]['median_ms']:.1f}"
+                        for g in ("rgb_encoder", "depth_encoder") if g in q)
+        out.append(f"int8 convolutions (same run): every conv a QLinearConv {c['ort_int8_qlinearconv_ms']:.1f} ms "
+                   f"({r['qlinearconv_over_conv_gemm_int8']:.2f}x the default step, which lowers the large ones to "
+                   f"im2col + integer GEMM); encoders (ms, QLinearConv vs default): {enc}  ")
         s = c["soak"]
         out.append(f"memory (fp32 runtime alone, {s['steps']} steps, optimised-graph cache warm): after load "
                    f"{s['rss_after_load_mb']:.0f} MB, peak "

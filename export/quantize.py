@@ -123,8 +123,8 @@ def _lower_convs(path: Path) -> list[str]:
 
 
 def export_int8(fp32_dir: str | Path, doc: dict[str, Any], calibration: Iterable[Any] | None = None,
-                dynamic: bool = True, conv_gemm: bool = True) -> Path:
-    """Write ``fp32_dir/int8/`` (see the module docstring); returns that folder."""
+                dynamic: bool = True, conv_gemm: bool = True, dest: str | Path | None = None) -> Path:
+    """Write ``dest`` (default ``fp32_dir/int8/``; see the module docstring); returns that folder."""
     import onnxruntime as ort
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -132,8 +132,8 @@ def export_int8(fp32_dir: str | Path, doc: dict[str, Any], calibration: Iterable
     from export.to_onnx import _graph_entry, _write_manifest
 
     root = Path(fp32_dir).resolve()
-    out = root / "int8"
-    out.mkdir(exist_ok=True)
+    out = root / "int8" if dest is None else Path(dest).resolve()
+    out.mkdir(parents=True, exist_ok=True)
     m = Manifest.load(root)
     if calibration is None:
         calibration = synthetic_calibration(m.input_height, m.input_width, depth_norm=m.depth_normalisation)
