@@ -3,7 +3,12 @@
 1. **Data**: synthetic car drives and windows of replayed real KITTI 00 motion (``../shared/data``),
    rendered RGB + metric depth + EuRoC-grade IMU with a 0.05 m/s^2 accelerometer bias; training
    and held-out sequences differ in scene (seed) and trajectory (seed / disjoint replay windows).
-   The held-out sequences are written in EuRoC layout to ``DIR/data/``.
+   The training sequences are speed-randomised -- the i-th car / replay sequence moves at
+   0.5x ... 1.3x its generated / recorded speed -- so that the few training scenes cover slow
+   and fast driving; held-out sequences keep their speed.  (Without it, the held-out slow drive
+   ``car_s1002``, slower than every training drive, came out at t_rel 36 %: the front-end had
+   learned the training speeds, not speed.)  The held-out sequences are written in EuRoC layout
+   to ``DIR/data/``.
 2. **Training** (``configs/demo.toml``): the paper's staged schedule, shortened -- front-end with
    the single LSTM, then the frozen front-end with the dual LSTMs + AGE, then the "w/o DB"
    ablation: the single LSTM trained as long on the same frozen front-end.
@@ -63,6 +68,9 @@ class DemoPlan:
     lengths_m: tuple[float, ...]
     acc_bias_m_s2: float = 0.05
     calibration_pairs: int = 32
+    #: speed randomisation of the training sequences only: the i-th car / replay sequence has
+    #: its motion scaled by a factor spread evenly over this range (held-out ones: 1.0)
+    train_speed_scales: tuple[float, float] = (0.5, 1.3)
 
 
 FULL = DemoPlan("demo.toml", 64, 128, train_car=7, train_replay=7, train_seconds=30.0, test_car=2, test_replay=2,
@@ -80,26 +88,46 @@ def _noise(seed: int, bias_m_s2: float):
     return ImuNoise(acc_bias_init_m_s2=tuple(float(x) for x in d * (bias_m_s2 / np.linalg.norm(d))))
 
 
-def make_datasets(plan: DemoPlan, seed: int = 0, progress: bool = True) -> tuple[list, list]:
-    """Training and held-out synthetic sequences (disjoint scenes, trajectories and replay windows)."""
-    from tqdm import tqdm
+def _speed_scale(plan: DemoPlan, i: int, n: int) -> float:
+    """Speed factor of the i-th of n training sequences of a kind (evenly over the plan's range)."""
+    lo, hi = plan.train_speed_scales
+    f = 0.0 if n == 1 else i / (n - 1)
+    return float(lo * (1.0 - f) + hi * f)
 
-    from dbvio_train.data.synthetic import make_sequence
 
+def dataset_specs(plan: DemoPlan, seed: int = 0) -> list[tuple[str, dict[str, Any]]]:
+    """``(split, make_sequence kwargs)`` of every demo sequence; checks the splits are disjoint.
+
+    Training sequences are speed-randomised (``plan.train_speed_scales``); held-out ones keep
+    the motion as generated / recorded.
+    """
     specs: list[tuple[str, dict[str, Any]]] = []
     for i in range(plan.train_car):
-        specs.append(("train", dict(preset="car", seed=seed + 1 + i, seconds=plan.train_seconds)))
+        specs.append(("train", dict(preset="car", seed=seed + 1 + i, seconds=plan.train_seconds,
+                                    speed_scale=_speed_scale(plan, i, plan.train_car))))
     for i in range(plan.train_replay):
         specs.append(("train", dict(preset="kitti_replay", seed=seed + 101 + i, seconds=plan.train_seconds,
-                                    start_s=5.0 + i * (plan.train_seconds + 5.0))))
+                                    start_s=5.0 + i * (plan.train_seconds + 5.0),
+                                    speed_scale=_speed_scale(plan, i, plan.train_replay))))
     for i in range(plan.test_car):
         specs.append(("test", dict(preset="car", seed=seed + 1001 + i, seconds=plan.test_seconds)))
     for i in range(plan.test_replay):
         specs.append(("test", dict(preset="kitti_replay", seed=seed + 2001 + i, seconds=plan.test_seconds,
                                    start_s=REPLAY_SPLIT_S + 5.0 + i * (plan.test_seconds + 2.0))))
     for split, kw in specs:
-        if kw.get("start_s") is not None and split == "train" and kw["start_s"] + kw["seconds"] > REPLAY_SPLIT_S:
+        recorded_s = kw["seconds"] * kw.get("speed_scale", 1.0)  # of the KITTI recording a replay covers
+        if kw.get("start_s") is not None and split == "train" and kw["start_s"] + recorded_s > REPLAY_SPLIT_S:
             raise ValueError(f"training replay window {kw} overlaps the held-out part of KITTI 00")
+    return specs
+
+
+def make_datasets(plan: DemoPlan, seed: int = 0, progress: bool = True) -> tuple[list, list]:
+    """Training and held-out synthetic sequences (disjoint scenes, trajectories and replay windows)."""
+    from tqdm import tqdm
+
+    from dbvio_train.data.synthetic import make_sequence
+
+    specs = dataset_specs(plan, seed)
     train_seqs, test_seqs = [], []
     for split, kw in tqdm(specs, desc="data: render", unit="seq", disable=not progress):
         name = f"{split}_{kw['preset']}_s{kw['seed']}"

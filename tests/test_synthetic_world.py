@@ -144,3 +144,38 @@ def test_write_euroc_round_trip(tmp_path):
     np.testing.assert_array_equal(back.load_rgb(3), seq.load_rgb(3))
     np.testing.assert_array_equal(back.load_depth(3), seq.load_depth(3))
     np.testing.assert_allclose(back.age_phi(10), seq.age_phi(10), atol=1e-7)
+
+
+def test_speed_scale_replays_the_same_path_faster_and_caps_the_car():
+    from dbvio_runtime.errors import InputError
+    from dbvio_train.data.synthetic.trajectories import _time_scaled
+    from dbvio_train.data.synthetic.world import make_trajectory
+
+    base, start = make_trajectory("kitti_replay", 20.0, 1, start_s=40.0)
+    t = np.linspace(0.0, 15.0, 41)
+    # time scaling itself is exact: new(t) = base(1.25 t), velocity and body rate x1.25
+    fast = _time_scaled(base, 1.25)
+    np.testing.assert_allclose(fast.position_m(t), base.position_m(1.25 * t), atol=1e-9)
+    np.testing.assert_allclose(fast.velocity_m_s(t), 1.25 * base.velocity_m_s(1.25 * t), atol=1e-9)
+    np.testing.assert_allclose(fast.angular_velocity_body_rad_s(t), 1.25 * base.angular_velocity_body_rad_s(1.25 * t),
+                               atol=1e-9)
+    # a faster replay covers seconds * scale of the recording: the same path as the plain replay
+    replay, start_fast = make_trajectory("kitti_replay", 16.0, 1, start_s=40.0, speed_scale=1.25)
+    assert start_fast == start and replay.t_end_s >= 16.0
+    assert np.abs(replay.position_m(t) - base.position_m(1.25 * t)).max() < 0.01  # refit of a longer window: mm
+    slow_car, _ = make_trajectory("car", 30.0, 3, speed_scale=0.5)
+    v = np.linalg.norm(slow_car.velocity_m_s(np.arange(0.0, 30.0, 0.1)), axis=-1)
+    assert v.max() <= 7.5 + 0.05  # the 15 m/s cap, halved
+    with pytest.raises(InputError, match="speed_scale"):
+        make_trajectory("car", 10.0, 3, speed_scale=0.0)
+
+
+def test_demo_speed_randomises_training_sequences_only():
+    from dbvio_train.demo import FULL, dataset_specs
+
+    specs = dataset_specs(FULL)
+    train = [kw.get("speed_scale", 1.0) for split, kw in specs if split == "train"]
+    test = [kw.get("speed_scale", 1.0) for split, kw in specs if split == "test"]
+    lo, hi = FULL.train_speed_scales
+    assert min(train) == lo and max(train) == hi and len(set(train)) > 2
+    assert test == [1.0] * (FULL.test_car + FULL.test_replay)

@@ -150,13 +150,16 @@ def load_kitti_poses_txt(path: str | Path) -> NDArray[np.float64]:
 
 
 def kitti_replay_trajectory(
-    gt_path: str | Path, times_path: str | Path, seconds: float, start_s: float | None, seed: int, T_body_cam: NDArray
+    gt_path: str | Path, times_path: str | Path, seconds: float, start_s: float | None, seed: int, T_body_cam: NDArray,
+    time_scale: float = 1.0,
 ) -> tuple[SplineTrajectory, float]:
     """Replay a window of KITTI ground truth: the body follows the real camera's motion.
 
     The KITTI world is the first camera (y down); it is rotated to z up, and the body pose
     is ``T_world_cam @ inv(T_body_cam)`` so the synthetic camera retraces the real one.
-    Returns the trajectory (time from 0) and the start time used in the KITTI file.
+    ``time_scale`` > 1 replays it faster (``seconds`` of output cover ``seconds * time_scale``
+    of the recording).  Returns the trajectory (time from 0) and the start time used in the
+    KITTI file.
     """
     from ..formats import read_number_rows
 
@@ -167,11 +170,12 @@ def kitti_replay_trajectory(
     fix = np.eye(4)
     fix[:3, :3] = R_BODY_CAM_NOMINAL  # camera-like world (x right, y down, z fwd) -> (x fwd, y left, z up)
     T_world_body = fix @ T_wc @ np.linalg.inv(T_body_cam)
-    return _replay(times, T_world_body, seconds, start_s, seed, knot_dt_s=0.5)
+    return _replay(times, T_world_body, seconds, start_s, seed, knot_dt_s=0.5, time_scale=time_scale)
 
 
 def euroc_replay_trajectory(
-    gt_csv: str | Path, seconds: float, start_s: float | None, seed: int, T_body_cam: NDArray
+    gt_csv: str | Path, seconds: float, start_s: float | None, seed: int, T_body_cam: NDArray,
+    time_scale: float = 1.0,
 ) -> tuple[SplineTrajectory, float]:
     """Replay a window of EuRoC ground truth (body = IMU frame, world z up).
 
@@ -185,13 +189,32 @@ def euroc_replay_trajectory(
     T_wb = se3_from_rt(quat_wxyz_to_matrix(rows[:, 4:8]), rows[:, 1:4])
     fix = np.eye(4)
     fix[:3, :3] = R_EUROC_BODY_SYNTH_BODY
-    return _replay(times, T_wb @ fix, seconds, start_s, seed, knot_dt_s=0.1)
+    return _replay(times, T_wb @ fix, seconds, start_s, seed, knot_dt_s=0.1, time_scale=time_scale)
+
+
+def _time_scaled(traj: SplineTrajectory, scale: float) -> SplineTrajectory:
+    """``traj`` played ``scale`` times as fast: ``new(t) = traj(scale * t)`` (knots divided by scale)."""
+
+    def faster(b: BSpline) -> BSpline:
+        return BSpline(b.t / scale, b.c, b.k, extrapolate=b.extrapolate)
+
+    return SplineTrajectory(faster(traj.position), faster(traj.euler_rpy), traj.t_start_s / scale, traj.t_end_s / scale)
 
 
 def _replay(
-    times: NDArray, T_world_body: NDArray, seconds: float, start_s: float | None, seed: int, knot_dt_s: float
+    times: NDArray, T_world_body: NDArray, seconds: float, start_s: float | None, seed: int, knot_dt_s: float,
+    time_scale: float = 1.0,
 ) -> tuple[SplineTrajectory, float]:
-    """Fit a window (1 s margin each side) of real body poses; time 0 = ``start_s`` of the recording."""
+    """Fit a window (1 s margin each side) of real body poses; time 0 = ``start_s`` of the recording.
+
+    With ``time_scale`` s the window covers ``seconds * s`` of the recording, played s times as
+    fast (recording time ``start_s + s * t``).
+    """
+    if not time_scale > 0:
+        raise InputError(f"time_scale must be > 0, got {time_scale}")
+    if time_scale != 1.0:
+        traj, start = _replay(times, T_world_body, seconds * time_scale, start_s, seed, knot_dt_s, 1.0)
+        return _time_scaled(traj, time_scale), start
     t_rel = times - times[0]
     duration = float(t_rel[-1])
     if seconds > duration - 2.0:

@@ -91,18 +91,29 @@ def intrinsics(height: int, width: int, focal_per_width: float) -> NDArray[np.fl
 
 
 def make_trajectory(preset: str, seconds: float, seed: int, start_s: float | None = None,
-                    data_dir: Path | None = None) -> tuple[SplineTrajectory, float | None]:
-    """The body trajectory of ``preset`` over at least ``[-1, seconds + 1]`` s (and its replay start)."""
+                    data_dir: Path | None = None, speed_scale: float = 1.0) -> tuple[SplineTrajectory, float | None]:
+    """The body trajectory of ``preset`` over at least ``[-1, seconds + 1]`` s (and its replay start).
+
+    ``speed_scale`` (> 0) makes the motion faster or slower: the car's speed cap is scaled, and a
+    replay runs the recorded path at ``speed_scale`` times real time (same path, velocities x s,
+    accelerations x s^2).  Training sets use it to cover a wider range of speeds than a few
+    seeds happen to draw (speed randomisation); 1.0 is the motion as generated / recorded.
+    """
+    if not speed_scale > 0:
+        raise InputError(f"speed_scale must be > 0, got {speed_scale}")
     rig = RIGS[preset]
     data_dir = shared_data_dir() if data_dir is None else Path(data_dir)
     if preset == "car":
-        return car_trajectory(seconds, seed), None
+        return car_trajectory(seconds, seed, max_speed_m_s=15.0 * speed_scale), None
     if preset == "mav":
+        if speed_scale != 1.0:
+            raise InputError("speed_scale is not supported for the mav preset")
         return mav_trajectory(seconds, seed), None
     if preset == "kitti_replay":
         return kitti_replay_trajectory(data_dir / "KITTI_00_gt.txt", data_dir / "KITTI_00_gt_times.txt", seconds,
-                                       start_s, seed, rig.T_body_cam)
-    return euroc_replay_trajectory(data_dir / "V102_groundtruth.csv", seconds, start_s, seed, rig.T_body_cam)
+                                       start_s, seed, rig.T_body_cam, time_scale=speed_scale)
+    return euroc_replay_trajectory(data_dir / "V102_groundtruth.csv", seconds, start_s, seed, rig.T_body_cam,
+                                   time_scale=speed_scale)
 
 
 def _scene_path(traj: SplineTrajectory, T_bc: NDArray) -> NDArray[np.float64]:
@@ -136,8 +147,11 @@ def make_sequence(
     data_dir: str | Path | None = None,
     name: str | None = None,
     depth_degradation: DepthDegradation | None = None,
+    speed_scale: float = 1.0,
 ) -> SyntheticSequence:
     """One synthetic run (see the module docstring for the presets); frames render lazily.
+
+    ``speed_scale``: faster / slower motion, see :func:`make_trajectory`.
 
     ``depth_degradation`` (default none: exact metric depth) degrades every depth map from
     ``seed`` and the frame index (:mod:`.depth_degrade`); ``seq.depth_scale`` is its factor.
@@ -149,7 +163,8 @@ def make_sequence(
     rig = RIGS[preset]
     fps = rig.frame_rate_hz if frame_rate_hz is None else float(frame_rate_hz)
     kpf = rig.imu_per_frame if imu_per_frame is None else int(imu_per_frame)
-    traj, replay_start = make_trajectory(preset, seconds, seed, start_s, None if data_dir is None else Path(data_dir))
+    traj, replay_start = make_trajectory(preset, seconds, seed, start_s, None if data_dir is None else Path(data_dir),
+                                         speed_scale)
     n = int(np.floor(seconds * fps + 1e-6)) + 1
     times = np.arange(n) / fps
     T_bc = rig.T_body_cam
