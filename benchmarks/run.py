@@ -53,6 +53,10 @@ def _cpu_flags() -> list[str]:
     return sorted(f for f in flags if f.startswith(("avx512_vnni", "avx512_bf16", "amx", "avx_vnni", "avx512f")))
 
 
+#: folder (beside int8/) of the previous int8 scheme -- every conv a QLinearConv -- timed beside the default
+QLINEARCONV = "int8_qlinearconv"
+
+
 def export_cached(name: str, cache: Path, quick: bool, seed: int = 0) -> tuple[Any, Path, float]:
     """The config's model (seeded) and its exported folder (fp32 + int8/), reused when it matches."""
     import torch
@@ -79,9 +83,6 @@ def export_cached(name: str, cache: Path, quick: bool, seed: int = 0) -> tuple[A
     # the previous int8 scheme (every conv a QDQ Conv -> QLinearConv), timed beside the default
     export_int8(out, json.loads(paths[0].read_text()), conv_gemm=False, dest=out / QLINEARCONV)
     return model, out, time.perf_counter() - t0
-
-
-QLINEARCONV = "int8_qlinearconv"
 
 
 def _export_source_digest() -> str:

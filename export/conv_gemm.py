@@ -1,9 +1,9 @@
 """Lower the int8 convolutions of a QDQ graph to im2col + integer GEMM.
 
 Why: onnxruntime (1.32, x86) runs a QDQ ``Conv`` as ``QLinearConv``, whose symmetric
-int8 kernel uses AVX512-VNNI at about 0.6 TOPS per core on this CPU, while its integer
+int8 kernel uses AVX512-VNNI at about 0.5-0.6 TOPS per core on this CPU, while its integer
 GEMM (``MatMulInteger`` / ``MatMulIntegerToFloat``, MLAS QGEMM) dispatches to AMX where the
-CPU has it and reaches 1.4-1.8 TOPS on the same layer shapes.  Expressing a convolution as
+CPU has it and reaches 1.4-1.8 TOPS on the same layer shapes (0.9-1.3 TOPS with the gather).  Expressing a convolution as
 a gather of its patches (im2col, one ``Gather`` with a constant index table on the
 channels-last, zero-point-padded uint8 activation) followed by a GEMM with the reshaped
 int8 weights gives the same quantised arithmetic on the faster kernel
@@ -21,9 +21,9 @@ and symmetric int8 weights are lowered, and of those only the ones worth it (mea
 this machine, 1 thread): at least ``min_in_channels`` input channels -- the first layer of an
 encoder (6 or 2 input channels) gathers rows of a few bytes each, 21 ms vs 5 ms for
 ``QLinearConv`` at 256x512 -- and at least ``min_macs`` multiply-accumulates -- the four extra
-small ops per layer cost more than they save on the demo's 1-10 M MAC layers (0.48 vs 0.39 ms
-for its whole encoder), while every layer of the paper encoders (150-1700 M MACs) gains
-1.3-2.3x.
+small ops per layer cost more than they save on the demo's 1-10 M MAC layers (0.6-1.2x per
+layer; 0.48 vs 0.39 ms for its whole encoder), while every other layer of the paper encoders
+(150-1700 M MACs) gains 1.2-2.5x.  On a CPU without AMX, measure before relying on it.
 """
 
 from __future__ import annotations
@@ -129,11 +129,11 @@ def lower_qdq_convs(model, min_in_channels: int | None = None, min_macs: int | N
 
     ``min_in_channels`` / ``min_macs`` default to :data:`MIN_IN_CHANNELS` / :data:`MIN_MACS`.
     """
-    min_in_channels = MIN_IN_CHANNELS if min_in_channels is None else min_in_channels
-    min_macs = MIN_MACS if min_macs is None else min_macs
     import onnx
     from onnx import helper, numpy_helper
 
+    min_in_channels = MIN_IN_CHANNELS if min_in_channels is None else min_in_channels
+    min_macs = MIN_MACS if min_macs is None else min_macs
     model = onnx.shape_inference.infer_shapes(model)
     g = model.graph
     inits = {i.name: i for i in g.initializer}
@@ -184,11 +184,9 @@ def lower_qdq_convs(model, min_in_channels: int | None = None, min_macs: int | N
                              [p + "_a"], name=p + "_patch_matrix"),
         ]
         wmat = np.ascontiguousarray(q.weight.transpose(2, 3, 1, 0).reshape(k, o))
-        mm_in = [p + "_a", init("_w", wmat), q.x_scale, init("_w_scale", q.w_scale), q.x_zero_point, ""]
-        if q.bias is not None:
-            mm_in.append(init("_bias", q.bias.astype(np.float32)))
-        else:
-            mm_in = mm_in[:5]
+        mm_in = [p + "_a", init("_w", wmat), q.x_scale, init("_w_scale", q.w_scale), q.x_zero_point]
+        if q.bias is not None:  # inputs 6 (b_zero_point, none: symmetric) and 7 (bias)
+            mm_in += ["", init("_bias", q.bias.astype(np.float32))]
         new_nodes += [
             helper.make_node("MatMulIntegerToFloat", mm_in, [p + "_y"], domain="com.microsoft", name=p + "_matmul"),
             helper.make_node("Reshape", [p + "_y", init("_nhwc_shape", np.array([0, ho, wo, o], np.int64))],
@@ -200,10 +198,6 @@ def lower_qdq_convs(model, min_in_channels: int | None = None, min_macs: int | N
     del g.node[:]
     g.node.extend(new_nodes)
     g.initializer.extend(new_inits)
-    used = {i for n in g.node for i in n.input} | {o.name for o in g.output}
-    keep = [i for i in g.initializer if i.name in used]
-    del g.initializer[:]
-    g.initializer.extend(keep)
     # drop nodes left without consumers (the weight/bias/input DequantizeLinear of lowered convs)
     while True:
         used = {i for n in g.node for i in n.input} | {o.name for o in g.output}

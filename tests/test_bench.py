@@ -76,6 +76,19 @@ def test_quick_benchmark_run_writes_report(tmp_path):
     assert doc["peak_gemm"]["peak_gflops"] > 0 and doc["import"]["dbvio_runtime"]["torch_loaded"] is False
     md = (out / "bench.md").read_text()
     assert "| small |" in md and "torch bf16" in md
+    assert small["ort_int8_qlinearconv_ms"] > 0 and "every conv a QLinearConv" in md
+
+
+def test_conv_gemm_layer_benchmark_covers_every_encoder_layer():
+    from benchmarks.conv_gemm import encoder_layers, measure, render
+
+    rows = measure("small", threads=1, repeats=2)
+    assert [(r["c_in"], r["c_out"]) for r in rows] == [(r["c_in"], r["c_out"]) for r in encoder_layers("small")]
+    assert len(rows) == 9 and rows[0]["c_in"] == 6 and rows[0]["h"] == 64
+    for r in rows:
+        assert r["qlinearconv_ms"] > 0 and r["conv_gemm_ms"] > 0 and r["macs"] > 0
+        assert r["lowered_by_default"] is False  # the small config's layers are below the MAC threshold
+    assert render(rows).count("\n") == len(rows) + 1
 
 
 @pytest.mark.slow
