@@ -227,3 +227,24 @@ def test_cli_exports_a_checkpoint(tmp_path):
                     for r in run_odometer(Odometer.from_dir(out, threads=1), stream, R0, with_depth=False)[1:]])
     ref = torch_reference_poses(model, stream, R0, np.eye(3))
     assert np.abs(got - ref).max() <= 1e-4
+
+
+def test_cli_int8_qlinearconv_flag_keeps_every_conv_a_qdq_conv(tmp_path, monkeypatch):
+    import export.conv_gemm as cg
+    from export.to_onnx import main
+
+    monkeypatch.setattr(cg, "MIN_MACS", 0)  # the tiny model's layers are below the default threshold
+    model = tiny_model(seed=4, use_dgf=False, use_age=False)
+    ckpt = tmp_path / "ckpt.pt"
+    torch.save({"format_version": 1, "model": model.state_dict(), "model_config": model.cfg.to_dict(), "meta": {}}, ckpt)
+    ops = {}
+    for flag in ([], ["--int8-qlinearconv"]):
+        out = tmp_path / ("plain" if not flag else "qlc")
+        assert main(["--checkpoint", str(ckpt), "--out", str(out), "--exporter", "torchscript", "--int8", *flag]) == 0
+        entry = next(g for g in json.loads((out / "int8" / "manifest.json").read_text())["graphs"]
+                     if g["name"] == "rgb_encoder")
+        assert ("conv_gemm" in entry["quantisation"]) == (not flag)
+        ops[bool(flag)] = [n.op_type for n in onnx.load(str(out / "int8" / entry["file"])).graph.node]
+    # the layers with < 16 input channels (the first two of this 1/8-width encoder) stay convolutions
+    assert ops[False].count("MatMulIntegerToFloat") == 7 and ops[False].count("Conv") == 2
+    assert "MatMulIntegerToFloat" not in ops[True] and ops[True].count("Conv") == 9
