@@ -24,6 +24,8 @@ encoder (6 or 2 input channels) gathers rows of a few bytes each, 21 ms vs 5 ms 
 small ops per layer cost more than they save on the demo's 1-10 M MAC layers (0.6-1.2x per
 layer; 0.48 vs 0.39 ms for its whole encoder), while every other layer of the paper encoders
 (150-1700 M MACs) gains 1.2-2.5x.  On a CPU without AMX, measure before relying on it.
+``MatMulIntegerToFloat`` is an onnxruntime contrib op (``com.microsoft``, in the standard
+wheels); a runtime built without contrib ops needs the ``--int8-qlinearconv`` export.
 """
 
 from __future__ import annotations
