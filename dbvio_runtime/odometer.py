@@ -132,8 +132,10 @@ class OdometerOptions:
         return Path(self.graph_cache)
 
     def __post_init__(self) -> None:
-        if self.memory_arena not in ("shared", "session", "off"):
-            raise InputError(f"OdometerOptions.memory_arena must be 'shared', 'session' or 'off', got {self.memory_arena!r}")
+        from .sessions import ARENA_MODES  # no onnxruntime import: sessions loads it lazily
+
+        if self.memory_arena not in ARENA_MODES:
+            raise InputError(f"OdometerOptions.memory_arena must be one of {ARENA_MODES}, got {self.memory_arena!r}")
         if not isinstance(self.graph_cache, (str, Path, type(None))):
             raise InputError(f"OdometerOptions.graph_cache must be a folder, 'auto' or None, got {self.graph_cache!r}")
         for name in ("threads", "small_graph_threads"):

@@ -24,8 +24,6 @@ from dbvio_runtime.imu import AttitudeIntegrator, initial_camera_attitude, resam
 RgbLoader = Callable[[int], NDArray[np.uint8]]
 DepthLoader = Callable[[int], NDArray[np.float32]]
 
-#: the gravity alignment of a non-gravity-aligned GT world averages the IMU over this long (s)
-
 
 class Sequence:
     """Frames, IMU and ground truth of one run, with the derived training targets.
