@@ -5,7 +5,8 @@ folder (own ``manifest.json``, ``precision: "int8"``) that ``Odometer.from_dir``
 
 * the convolutions of ``rgb_encoder``, ``depth_encoder``, ``visual_fusion`` -- ~all of
   the FLOPs -- are quantised with ``onnxruntime.quantization.quantize_static``: QDQ format,
-  per-channel symmetric int8 weights, uint8 activations, MinMax calibration over the
+  per-channel symmetric int8 weights in the 7-bit range :data:`WEIGHT_RANGE` (saturation-safe
+  on every x86 kernel), uint8 activations, MinMax calibration over the
   calibration frames (the fusion is calibrated on the fp32 encoders' outputs);
 * with ``conv_gemm=True`` (the default) the large ones among those convolutions are then
   lowered to im2col + integer GEMM (:mod:`export.conv_gemm`): the same quantised arithmetic
@@ -42,6 +43,16 @@ from dbvio_runtime.manifest import MANIFEST_NAME, Manifest
 from dbvio_runtime.preprocess import DepthNormalisation, preprocess_depth, preprocess_rgb
 
 QUANTISED = ("rgb_encoder", "depth_encoder", "visual_fusion")
+
+#: Weights use 7 bits ([-64, 64]) so that no x86 int8 kernel can saturate.  Without VNNI
+#: (SSE4.1/AVX2/AVX-512BW), onnxruntime's u8 x s8 kernels multiply with ``pmaddubsw``, which
+#: adds two u8*s8 products into a *saturating* int16: 2 * 255 * 127 = 64770 overflows it,
+#: 2 * 255 * 64 = 32640 does not.  7 bits give the same answer on every kernel (onnxruntime's
+#: ``reduce_range``, OpenVINO's documented workaround); ``tests/test_int8_cpu_kinds.py`` checks
+#: the exported range and runs the int8 graphs on an emulated AVX2-only CPU (qemu-user), where
+#: full-range weights fail the accuracy bound.  The accuracy cost is in the demo's int8 row.
+WEIGHT_RANGE = (-64, 64)
+FULL_WEIGHT_RANGE = (-127, 127)
 
 
 def synthetic_calibration(height: int, width: int, n: int = 16, seed: int = 0,
@@ -92,7 +103,7 @@ class _Reader:
         return next(self._it, None)
 
 
-def _dynamic_matmuls(src: Path, dst: Path) -> bool:
+def _dynamic_matmuls(src: Path, dst: Path, reduce_range: bool) -> bool:
     """Int8 weights + dynamic activations for every MatMul/Gemm with a constant weight; False if none."""
     import onnx
     from onnxruntime.quantization import QuantType, quantize_dynamic
@@ -102,7 +113,7 @@ def _dynamic_matmuls(src: Path, dst: Path) -> bool:
     if not any(n.op_type in ("MatMul", "Gemm") and len(n.input) > 1 and n.input[1] in consts for n in model.graph.node):
         return False
     quantize_dynamic(str(src), str(dst), op_types_to_quantize=["MatMul", "Gemm"], weight_type=QuantType.QInt8,
-                     per_channel=False)
+                     per_channel=False, reduce_range=reduce_range)
     return True
 
 
@@ -123,8 +134,13 @@ def _lower_convs(path: Path) -> list[str]:
 
 
 def export_int8(fp32_dir: str | Path, doc: dict[str, Any], calibration: Iterable[Any] | None = None,
-                dynamic: bool = True, conv_gemm: bool = True, dest: str | Path | None = None) -> Path:
-    """Write ``dest`` (default ``fp32_dir/int8/``; see the module docstring); returns that folder."""
+                dynamic: bool = True, conv_gemm: bool = True, dest: str | Path | None = None,
+                reduce_range: bool = True) -> Path:
+    """Write ``dest`` (default ``fp32_dir/int8/``; see the module docstring); returns that folder.
+
+    ``reduce_range=False`` gives full-range int8 weights, which saturate on x86 CPUs without
+    VNNI (see :data:`WEIGHT_RANGE`); kept to measure that, not for deployment.
+    """
     import onnxruntime as ort
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -162,6 +178,8 @@ def export_int8(fp32_dir: str | Path, doc: dict[str, Any], calibration: Iterable
     new_doc["precision"] = "int8"
     new_doc.pop("torchscript", None)
     new_doc.pop("variants", None)
+    w_range = WEIGHT_RANGE if reduce_range else FULL_WEIGHT_RANGE
+    dynamic_entry = dict(DYNAMIC_ENTRY, weight_range=list(w_range))
     graphs = []
     with tempfile.TemporaryDirectory() as tmp:
         for g in m.graphs:
@@ -175,9 +193,11 @@ def export_int8(fp32_dir: str | Path, doc: dict[str, Any], calibration: Iterable
                 quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
                 quantize_static(str(pre), str(static), _Reader(feeds[g.name]), quant_format=QuantFormat.QDQ,
                                 per_channel=True, op_types_to_quantize=["Conv"], activation_type=QuantType.QUInt8,
-                                weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax)
+                                weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax,
+                                reduce_range=reduce_range)
                 quantisation["static"] = {"method": "onnxruntime quantize_static", "ops": ["Conv"], "format": "QDQ",
-                                          "per_channel": True, "weights": "int8", "activations": "uint8",
+                                          "per_channel": True, "weights": "int8", "weight_range": list(w_range),
+                                          "activations": "uint8",
                                           "calibration": "MinMax", "calibration_batches": len(batches)}
                 lowered = _lower_convs(static) if conv_gemm else []
                 if lowered:
@@ -185,14 +205,14 @@ def export_int8(fp32_dir: str | Path, doc: dict[str, Any], calibration: Iterable
 
                     quantisation["conv_gemm"] = {"method": METHOD, "convs": lowered,
                                                  "min_in_channels": MIN_IN_CHANNELS, "min_macs": MIN_MACS}
-                if not (dynamic and _dynamic_matmuls(static, dst)):
+                if not (dynamic and _dynamic_matmuls(static, dst, reduce_range)):
                     shutil.copyfile(static, dst)
                 elif dynamic:
-                    quantisation["dynamic"] = dict(DYNAMIC_ENTRY)
+                    quantisation["dynamic"] = dict(dynamic_entry)
             elif dynamic:
                 quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
-                if _dynamic_matmuls(pre, dst):
-                    quantisation["dynamic"] = dict(DYNAMIC_ENTRY)
+                if _dynamic_matmuls(pre, dst, reduce_range):
+                    quantisation["dynamic"] = dict(dynamic_entry)
             if not quantisation:
                 dst = out / src.name
                 shutil.copyfile(src, dst)

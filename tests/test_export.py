@@ -16,6 +16,7 @@ from dbvio_runtime.sessions import GraphSession  # noqa: E402
 from export.graphs import build_pieces  # noqa: E402
 from runtime_streams import R_BC, TINY_CONFIG, exported_tiny, make_stream, run_odometer, tiny_model  # noqa: E402
 from runtime_streams import torch_reference_poses, torch_threads  # noqa: E402
+from int8_error_probe import encoder_outputs  # noqa: E402
 
 R0 = np.eye(3)
 
@@ -109,7 +110,7 @@ def test_int8_variant_is_close_to_fp32(full, tmp_path):
 
     import onnxruntime as ort
 
-    from export.quantize import export_int8, synthetic_calibration
+    from export.quantize import export_int8
 
     _, root = full
     fp32 = tmp_path / "m"
@@ -128,20 +129,8 @@ def test_int8_variant_is_close_to_fp32(full, tmp_path):
     entry = next(g for g in json.loads((out / "manifest.json").read_text())["graphs"] if g["name"] == "visual_fusion")
     assert set(entry["quantisation"]) == {"static", "dynamic"}
 
-    def run(folder, m, names):
-        s = {n: ort.InferenceSession(str(folder / m.graph(n).file), providers=["CPUExecutionProvider"])
-             for n in names}
-        feats, fv = [], []
-        for rgb, dep in synthetic_calibration(32, 64, n=8, seed=99):  # held out: not the calibration set
-            a = s["rgb_encoder"].run(None, {"rgb_pair": rgb[None]})[0]
-            b = s["depth_encoder"].run(None, {"depth_pair": dep[None]})[0]
-            feats.append(a)
-            fv.append(s["visual_fusion"].run(None, {"rgb_features": a, "depth_features": b})[0])
-        return np.concatenate(feats), np.concatenate(fv)
-
-    names = ["rgb_encoder", "depth_encoder", "visual_fusion"]
-    f32, v32 = run(fp32, Manifest.load(fp32), names)
-    f8, v8 = run(out, m8, names)
+    f32, v32 = encoder_outputs(fp32)
+    f8, v8 = encoder_outputs(out)
     # Loose bound, derived: one 8-bit conv layer (per-channel int8 weights, per-tensor uint8
     # MinMax activations) costs eps ~ 2-5 % relative error on this tiny random model; errors of
     # L layers add roughly in quadrature, sqrt(L) * eps, so the encoder (L = 9) lands near
