@@ -9,7 +9,8 @@ exported in ``eval()`` mode with a dynamic batch axis by the dynamo exporter
 (``torch.onnx.export(dynamo=True)``, opset 18), falling back to the TorchScript-based
 exporter for a module dynamo cannot handle; the manifest records which was used.  Each
 graph is checked with ``onnx.checker`` and run once in onnxruntime against its torch
-module (the max abs difference is recorded as ``parity_max_abs``).
+module: each output must satisfy ``max|ort - torch| <= PARITY_ATOL + PARITY_RTOL * max|torch|``
+(the max abs difference is recorded as ``parity_max_abs``).
 
 ``--int8`` adds ``DIR/int8/``: a complete second model folder whose convolutions are statically
 quantised (QDQ, per-channel weights, calibrated on synthetic or given frames) and whose other
@@ -42,10 +43,25 @@ from dbvio_runtime.preprocess import RGB_OFFSET, RGB_SCALE, DepthNormalisation
 if __package__ in (None, ""):  # run as a script: python export/to_onnx.py
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from export.graphs import GraphPiece, build_pieces, pose_outputs  # noqa: E402
+from export.graphs import GraphPiece, build_pieces, logvar_outputs, pose_outputs  # noqa: E402
 
 OPSET = 18
-PARITY_TOL = 1e-4
+#: Parity bound per output tensor: ``max|ort - torch| <= PARITY_ATOL + PARITY_RTOL * max|torch|``.
+#: Why relative: fp32 rounding scales with the values a graph computes, and kernels differ per CPU
+#: (a trained inertial encoder measured 1.8e-4 abs on an AVX-512 CPU without VNNI, with outputs in
+#: the tens).  Measured here on the test models: 1e-7 .. 2e-6 of max|torch| (torch fp32 itself is
+#: as far from float64), so 1e-4 leaves 50x headroom; a wrong export (a missing bias, a weight
+#: off by 1 %) is off by 1e-3 or more of it and fails (tests/test_export.py perturbs a graph).
+#: The floor covers outputs that are ~0 (zero-initialised residual heads).
+PARITY_RTOL = 1e-4
+PARITY_ATOL = 1e-5
+
+
+def parity_error(ref: np.ndarray, got: np.ndarray) -> tuple[float, float]:
+    """``(max abs difference, its bound)`` for one output (see :data:`PARITY_RTOL`)."""
+    ref = np.asarray(ref, dtype=np.float64)
+    err = float(np.abs(ref - np.asarray(got, dtype=np.float64)).max(initial=0.0))
+    return err, PARITY_ATOL + PARITY_RTOL * float(np.abs(ref).max(initial=0.0))
 
 
 class ExportError(RuntimeError):
@@ -136,10 +152,14 @@ def _check_parity(piece: GraphPiece, path: Path, batch: int = 3) -> float:
     ref = ref if isinstance(ref, tuple) else (ref,)
     sess = _ort_session(path)
     got = sess.run(piece.output_names, {n: t.numpy() for n, t in zip(piece.input_names, ins)})
-    err = max(float(np.abs(r.numpy() - o).max()) for r, o in zip(ref, got))
-    if not err <= PARITY_TOL:
-        raise ExportError(f"graph {piece.name!r}: onnxruntime vs torch max abs {err:.3g} > {PARITY_TOL}")
-    return err
+    worst = 0.0
+    for name, r, o in zip(piece.output_names, ref, got):
+        err, bound = parity_error(r.numpy(), o)
+        if not err <= bound:  # also catches NaN
+            raise ExportError(f"graph {piece.name!r} output {name!r}: onnxruntime vs torch max abs {err:.3g} > "
+                              f"{bound:.3g} (= {PARITY_ATOL:g} + {PARITY_RTOL:g} * max|torch|)")
+        worst = max(worst, err)
+    return worst
 
 
 def _sha256(path: Path) -> str:
@@ -203,6 +223,7 @@ def _manifest_doc(model: Any, graphs: list[dict], pieces: list[GraphPiece], meta
         "states": states,
         "pose_outputs": pose_outputs(pieces),
         "pose_convention": "[rotvec (rad, so(3) log), trans (m)] of frame t in camera frame t-1",
+        **({"uncertainty": uncertainty_section(logvar_outputs(pieces))} if logvar_outputs(pieces) else {}),
         "preprocessing": {
             "input_size_hw": [cfg.height, cfg.width],
             "color_order": "RGB",
@@ -220,6 +241,15 @@ def _manifest_doc(model: Any, graphs: list[dict], pieces: list[GraphPiece], meta
         "initial_state": "zeros",
         "meta": _jsonable(meta),
     }
+
+
+def uncertainty_section(logvars: list[str], rot: float = 1.0, trans: float = 1.0,
+                        calibration: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The manifest's ``uncertainty`` entry (schema: :mod:`dbvio_runtime.manifest`); the variance scale
+    starts at 1 and is set by :func:`export.uncertainty.set_variance_scale` once calibrated."""
+    return {"logvar_outputs": list(logvars), "variance_scale": {"rot": float(rot), "trans": float(trans)},
+            "covariance": "diag(exp(logvar)) * variance_scale of [rotvec (rad^2), trans (m^2)], frame t-1",
+            "calibration": calibration}
 
 
 def export_model(model: Any, out_dir: str | Path, meta: dict[str, Any] | None = None, int8: bool = False,

@@ -237,3 +237,41 @@ def test_cli_int8_qlinearconv_flag_keeps_every_conv_a_qdq_conv(tmp_path, monkeyp
     # the layers with < 16 input channels (the first two of this 1/8-width encoder) stay convolutions
     assert ops[False].count("MatMulIntegerToFloat") == 7 and ops[False].count("Conv") == 2
     assert "MatMulIntegerToFloat" not in ops[True] and ops[True].count("Conv") == 9
+
+
+def test_parity_bound_scales_with_the_outputs():
+    from export.to_onnx import PARITY_RTOL, parity_error
+
+    ref = np.linspace(-20.0, 20.0, 101, dtype=np.float32)
+    # CPU rounding on a trained graph (the no-VNNI machine's 1.8e-4 on outputs in the tens) passes...
+    err, bound = parity_error(ref, ref + 1.83e-4)
+    assert err <= bound
+    # ...a 1 % scale error, a dropped offset and a NaN do not
+    for wrong in (ref * 1.01, ref + 0.01, np.where(ref > 0, np.nan, ref)):
+        err, bound = parity_error(ref, wrong)
+        assert not err <= bound
+    # near-zero outputs fall back to the absolute floor
+    err, bound = parity_error(np.zeros(4), np.full(4, 2e-6))
+    assert err <= bound and bound < PARITY_RTOL
+
+
+def test_a_perturbed_graph_fails_the_export_parity_check(full, tmp_path):
+    from onnx import numpy_helper
+
+    from export.to_onnx import ExportError, _check_parity
+
+    model, root = full
+    m = Manifest.load(root)
+    for piece in build_pieces(model):
+        if piece.name not in ("inertial_raw", "rgb_encoder"):
+            continue
+        src = root / m.graph(piece.name).file
+        assert _check_parity(piece, src) >= 0.0  # the exported graph passes
+        proto = onnx.load(str(src))
+        big = max((i for i in proto.graph.initializer if i.data_type == onnx.TensorProto.FLOAT),
+                  key=lambda i: numpy_helper.to_array(i).size)
+        big.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(big) * np.float32(1.01), big.name))
+        bad = tmp_path / f"{piece.name}_perturbed.onnx"
+        onnx.save(proto, str(bad))
+        with pytest.raises(ExportError, match=piece.name):
+            _check_parity(piece, bad)
