@@ -60,3 +60,21 @@ class DataFormatError(DbvioRuntimeError, ValueError):
         super().__init__(where + message)
         self.path = None if path is None else Path(path)
         self.line = line
+
+
+class CalibrationError(DataFormatError):
+    """A calibration file (Kalibr camchain, EuRoC sensor.yaml, KITTI calib.txt) is missing a key,
+    names an unknown camera model, or holds an impossible value; names the file and the key."""
+
+    def __init__(self, message: str, path: str | Path | None = None, key: str | None = None,
+                 line: int | None = None):
+        super().__init__(f"{key}: {message}" if key else message, path, line)
+        self.key = key
+
+
+class CameraMismatchError(InputError):
+    """A frame or depth map disagrees with its camera model (resolution), or cameras do not fit together."""
+
+
+class FrameRateError(InputError):
+    """A sequence's frame interval cannot be matched to the model's training interval."""
