@@ -1,0 +1,305 @@
+"""OpenVINO session adapter: the same interface as :class:`dbvio_runtime.sessions.GraphSession`.
+
+``OpenVinoSession(spec, path, threads)`` reads the graph's ONNX file directly (OpenVINO's
+ONNX frontend, what ``openvino.Core().read_model`` uses for ``.onnx``), fixes the symbolic
+batch axis to the runtime's batch 1 (static shapes let the CPU plugin pick its kernels
+once), checks the inputs and outputs against the manifest and compiles the graph for ``"CPU"`` with
+
+* ``INFERENCE_PRECISION_HINT`` f32: on AMX / ``avx512_bf16`` CPUs OpenVINO would otherwise run
+  fp32 graphs in bf16 (outputs off by ~1e-2 relative, not the fp32 graph the manifest
+  describes).  A QDQ int8 graph still runs OpenVINO's own int8 kernels: its
+  Quantize/Dequantize pairs are folded into int8 convolutions whatever the hint;
+* ``INFERENCE_NUM_THREADS = threads`` (None: OpenVINO's default, every core), one stream,
+  the latency hint;
+* CPU pinning **off**: the runtime runs two one-thread graphs side by side from two Python
+  threads (:mod:`dbvio_runtime.schedule`); pinned, each compiled model binds its worker to a
+  core it picks alone, without knowing about the other model, so both can land on the same
+  core (``benchmarks/run.py`` times the encoders side by side).
+
+openvino is an optional extra (``pip install dbvio-runtime[openvino]``) and is imported only
+when a session is built.  Errors are the runtime's own: :class:`OpenVinoNotInstalledError`
+(no openvino), :class:`OpenVinoUnsupportedGraphError` (OpenVINO cannot read or compile a graph
+that is otherwise fine -- e.g. an onnxruntime contrib op its ONNX reader lacks -- so a
+caller choosing between backends skips that candidate), :class:`~dbvio_runtime.errors.ModelIntegrityError`
+(the file is missing or not ONNX) and :class:`~dbvio_runtime.errors.ManifestError` (I/O
+disagrees with the manifest).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import ManifestError, ModelIntegrityError
+from .manifest import BATCH_DIM, GraphSpec, Manifest
+
+#: the runtime runs every graph at batch 1
+RUNTIME_BATCH = 1
+INSTALL_HINT = "pip install dbvio-runtime[openvino]"
+#: what ``providers`` reports, in the place of onnxruntime's execution providers
+PROVIDERS = ("OpenVINO CPU",)
+
+
+class OpenVinoNotInstalledError(ManifestError, ImportError):
+    """The ``openvino`` package is not installed (an optional extra of dbvio-runtime)."""
+
+
+class OpenVinoUnsupportedGraphError(ManifestError):
+    """OpenVINO cannot read or compile this graph (an operator it does not implement, such as
+    onnxruntime's contrib ``com.microsoft`` ops in older OpenVINO releases); onnxruntime may.
+
+    ``ops`` names the operators OpenVINO reported (empty when it did not say)."""
+
+    def __init__(self, message: str, ops: tuple[str, ...] = ()):
+        super().__init__(message)
+        self.ops = ops
+
+
+def _ov() -> Any:
+    try:
+        import openvino
+    except ImportError as e:
+        raise OpenVinoNotInstalledError(f"the OpenVINO backend needs the openvino package: {INSTALL_HINT}") from e
+    return openvino
+
+
+_core_lock = threading.Lock()
+_core: Any = None
+
+
+def _get_core() -> Any:
+    """One ``openvino.Core`` per process (it holds the loaded plugins; creating one costs ~10 ms)."""
+    global _core
+    with _core_lock:
+        if _core is None:
+            _core = _ov().Core()
+        return _core
+
+
+_fe_lock = threading.Lock()
+_onnx_frontend: Any = None
+
+
+def _frontend() -> Any:
+    """OpenVINO's ONNX reader, the one ``Core.read_model`` uses for ``.onnx`` files.
+
+    Called directly so that a file that is not ONNX is not tried as TensorFlow, PaddlePaddle
+    ... as well (``read_model`` tries every frontend), and so its failures come typed:
+    ``OpConversionFailure`` for operators it cannot convert, ``GeneralFailure`` for an
+    unreadable file.
+    """
+    global _onnx_frontend
+    with _fe_lock:
+        if _onnx_frontend is None:
+            _ov()
+            from openvino.frontend import FrontEndManager
+
+            _onnx_frontend = FrontEndManager().load_by_framework("onnx")
+        return _onnx_frontend
+
+
+def read_onnx(path: str | Path) -> Any:
+    """``openvino.Model`` of an ONNX file (``Core().read_model(path)`` through the ONNX frontend)."""
+    fe = _frontend()
+    return fe.convert(fe.load(str(path)))
+
+
+def _unsupported_ops(text: str) -> tuple[str, ...]:
+    """The operators of OpenVINO's unconverted-operations report, e.g. ``com.microsoft.X``."""
+    import re
+
+    ops: list[str] = []
+    for m in re.finditer(r"(?:No conversion rule found for operations|Conversion is failed for):\s*([^\n]+)", text):
+        ops += [o.strip() for o in m.group(1).split(",") if o.strip()]
+    return tuple(dict.fromkeys(ops))
+
+
+def compile_properties(threads: int | None) -> dict[str, Any]:
+    """The CPU plugin properties of every session (see the module docstring)."""
+    ov = _ov()
+    import openvino.properties as props
+    import openvino.properties.hint as hints
+
+    cfg: dict[str, Any] = {
+        hints.inference_precision: ov.Type.f32,
+        hints.performance_mode: hints.PerformanceMode.LATENCY,
+        props.num_streams: 1,
+        hints.enable_cpu_pinning: False,
+    }
+    if threads is not None:
+        if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+            raise ValueError(f"threads must be a positive int or None, got {threads!r}")
+        cfg[props.inference_num_threads] = threads
+    return cfg
+
+
+def _names(port: Any) -> set[str]:
+    return set(port.get_names())
+
+
+def _check_io(spec: GraphSpec, model: Any, batch: int) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Ports of ``model`` by manifest name, after checking names, dtypes and shapes.
+
+    Shapes are checked on the model as read (a manifest int must be that static dim, the
+    ``"batch"`` axis must be dynamic: the rule :func:`~dbvio_runtime.manifest.check_session_io`
+    applies to onnxruntime) and, for the outputs, again at batch ``batch`` after reshaping.
+    """
+    ports = {}
+    for kind, specs, actual in (("input", spec.inputs, model.inputs), ("output", spec.outputs, model.outputs)):
+        by_name: dict[str, Any] = {}
+        for p in actual:
+            for n in _names(p):
+                by_name.setdefault(n, p)
+        names = sorted(p.get_any_name() for p in actual)
+        want = [s.name for s in specs]
+        if len(actual) != len(specs) or any(n not in by_name for n in want):
+            raise ManifestError(f"graph {spec.name!r}: {kind} names {names} disagree with the manifest {want}")
+        for s in specs:
+            p = by_name[s.name]
+            try:
+                dtype = str(np.dtype(p.get_element_type().to_dtype()))
+            except Exception:  # element types without a NumPy equivalent
+                dtype = str(p.get_element_type())
+            if dtype != s.dtype:
+                raise ManifestError(f"graph {spec.name!r}: {kind} {s.name!r} dtype is {dtype}, manifest says {s.dtype}")
+            ps = p.get_partial_shape()
+            got = [d.get_length() if d.is_static else None for d in ps] if ps.rank.is_static else None
+            ok = got is not None and len(got) == len(s.shape) and all(
+                (g == w) if isinstance(w, int) else g is None for g, w in zip(got, s.shape))
+            if not ok and kind == "output" and got is not None and len(got) == len(s.shape):
+                # an output's shape is inferred by OpenVINO, not declared: a dim it could not
+                # infer (None) is checked after the reshape below
+                ok = all(g is None or not isinstance(w, int) or g == w for g, w in zip(got, s.shape))
+            if not ok:
+                shown = "dynamic rank" if got is None else ["?" if g is None else g for g in got]
+                raise ManifestError(f"graph {spec.name!r}: {kind} {s.name!r} shape is {shown}, "
+                                    f"manifest says {list(s.shape)}")
+        ports[kind] = {s.name: by_name[s.name] for s in specs}
+    return ports["input"], ports["output"]
+
+
+def _short(e: BaseException) -> str:
+    """OpenVINO's message without its C++ source locations."""
+    lines = [ln.strip() for ln in str(e).splitlines()
+             if ln.strip() and not ln.lstrip().startswith(("Exception from", "Check '"))]
+    return " ".join(lines)[:600] or type(e).__name__
+
+
+def _concrete(shape: tuple[int | str, ...], batch: int) -> list[int]:
+    return [batch if d == BATCH_DIM else int(d) for d in shape]
+
+
+class OpenVinoSession:
+    """One ONNX graph on OpenVINO's CPU plugin: ``run(env) -> {output name: float32 array}``.
+
+    Built from ``path`` (a file the caller verified, e.g. ``Manifest.verified_path``);
+    ``threads`` caps the graph's threads (None: OpenVINO's default).  Safe to call from several
+    threads: each concurrent call gets its own infer request (one is kept per concurrent
+    caller, normally one); outputs are fresh arrays, never views of OpenVINO's buffers.
+    """
+
+    def __init__(self, spec: GraphSpec, path: str | Path, threads: int | None = None,
+                 batch: int = RUNTIME_BATCH):
+        ov = _ov()
+        core = _get_core()
+        self.spec = spec
+        self.threads = threads
+        path = Path(path)
+        if not path.is_file():
+            raise ModelIntegrityError(f"graph {spec.name!r}: {str(path)!r} is missing or not a regular file")
+        properties = compile_properties(threads)
+        from openvino.frontend import OpConversionFailure
+
+        try:
+            model = read_onnx(path)
+        except OpConversionFailure as e:
+            ops = _unsupported_ops(str(e))
+            raise OpenVinoUnsupportedGraphError(
+                f"graph {spec.name!r}: OpenVINO {ov.__version__} cannot convert {spec.file!r}"
+                + (f" (operators: {', '.join(ops)})" if ops else "") + f": {_short(e)}", ops) from e
+        except Exception as e:  # GeneralFailure: not ONNX, truncated, unreadable
+            raise ModelIntegrityError(f"graph {spec.name!r}: {spec.file!r} is not a loadable ONNX graph "
+                                      f"(OpenVINO): {_short(e)}") from e
+        in_ports, _ = _check_io(spec, model, batch)
+        try:
+            model.reshape({in_ports[s.name]: ov.PartialShape(_concrete(s.shape, batch)) for s in spec.inputs})
+        except Exception as e:
+            raise ManifestError(f"graph {spec.name!r}: OpenVINO cannot fix the batch axis to {batch}: {e}") from e
+        _, out_ports = _check_io_static(spec, model, batch)
+        try:
+            self.compiled = core.compile_model(model, "CPU", properties)
+        except Exception as e:  # the CPU plugin lacks a kernel for an operator that did convert
+            raise OpenVinoUnsupportedGraphError(
+                f"graph {spec.name!r}: OpenVINO {ov.__version__} cannot compile {spec.file!r} for CPU: {_short(e)}",
+                _unsupported_ops(str(e))) from e
+        del model  # the compiled model holds its own (repacked) weights
+        self.input_names = [t.name for t in spec.inputs]
+        self.output_names = [t.name for t in spec.outputs]
+        by_name = {}
+        for p in self.compiled.outputs:
+            for n in _names(p):
+                by_name.setdefault(n, p)
+        self._out_ports = [by_name[n] for n in self.output_names]
+        self.providers = PROVIDERS
+        self._lock = threading.Lock()
+        self._free = [self.compiled.create_infer_request()]
+
+    def run(self, env: Mapping[str, NDArray[np.float32]]) -> dict[str, NDArray[np.float32]]:
+        """Feed this graph's inputs from ``env`` (contiguous arrays are shared, not copied)."""
+        feeds = {n: env[n] for n in self.input_names}
+        with self._lock:
+            req = self._free.pop() if self._free else self.compiled.create_infer_request()
+        try:
+            res = req.infer(feeds, share_inputs=True, share_outputs=False)
+            return {n: res[p] for n, p in zip(self.output_names, self._out_ports)}
+        finally:
+            with self._lock:
+                self._free.append(req)
+
+
+def _check_io_static(spec: GraphSpec, model: Any, batch: int) -> tuple[dict[str, Any], dict[str, Any]]:
+    """After the reshape: every input and output has exactly the manifest's shape at ``batch``."""
+    ports = {}
+    for kind, specs, actual in (("input", spec.inputs, model.inputs), ("output", spec.outputs, model.outputs)):
+        by_name = {}
+        for p in actual:
+            for n in _names(p):
+                by_name.setdefault(n, p)
+        for s in specs:
+            ps = by_name[s.name].get_partial_shape()
+            want = _concrete(s.shape, batch)
+            got = [d.get_length() if d.is_static else None for d in ps] if ps.rank.is_static else None
+            if got != want:
+                raise ManifestError(f"graph {spec.name!r}: {kind} {s.name!r} shape at batch {batch} is "
+                                    f"{ps}, manifest says {want}")
+        ports[kind] = {s.name: by_name[s.name] for s in specs}
+    return ports["input"], ports["output"]
+
+
+def open_openvino_graph(manifest: Manifest, spec: GraphSpec, threads: int | None = None) -> OpenVinoSession:
+    """A checked OpenVINO session for ``spec``, built from the sha256-verified file."""
+    return OpenVinoSession(spec, manifest.verified_path(spec), threads)
+
+
+def load_openvino_sessions(manifest: Manifest, opts: Any) -> dict[str, OpenVinoSession]:
+    """Every graph of ``manifest`` on OpenVINO, with the thread plan ``load_sessions`` uses for
+    onnxruntime (``opts`` is an :class:`~dbvio_runtime.odometer.OdometerOptions`); the result
+    goes to ``Odometer(manifest, sessions, opts)`` in the place of onnxruntime's sessions."""
+    from .schedule import graph_levels, thread_plan
+
+    plan = thread_plan(graph_levels(manifest), opts.threads, opts.small_graph_threads, opts.parallel)
+    return {g.name: open_openvino_graph(manifest, g, threads=plan[g.name]) for g in manifest.graphs}
+
+
+def available() -> bool:
+    """Whether openvino can be imported (without importing it twice)."""
+    try:
+        _ov()
+    except OpenVinoNotInstalledError:
+        return False
+    return True
