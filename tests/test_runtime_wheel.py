@@ -18,13 +18,17 @@ from torchfree_venv import RUNTIME_DEPS, dependency_closure
 def test_wheel_metadata_requires_only_the_three_runtime_dependencies(runtime_wheel):
     with zipfile.ZipFile(runtime_wheel) as zf:
         meta = next(n for n in zf.namelist() if n.endswith(".dist-info/METADATA"))
-        requires = [
-            Requirement(line.split(":", 1)[1].strip()).name
+        reqs = [
+            Requirement(line.split(":", 1)[1].strip())
             for line in zf.read(meta).decode().splitlines()
             if line.startswith("Requires-Dist:")
         ]
         packages = {n.split("/")[0] for n in zf.namelist() if not n.split("/")[0].endswith(".dist-info")}
+    # a plain install brings only these; optional extras (the OpenVINO backend) only when asked for
+    requires = [r.name for r in reqs if r.marker is None or r.marker.evaluate({"extra": ""})]
+    extras = {r.name for r in reqs if r.marker is not None and r.marker.evaluate({"extra": "openvino"})}
     assert set(requires) == RUNTIME_DEPS
+    assert extras == {"openvino"}
     assert "torch" not in requires
     assert packages == {"dbvio_runtime"}, packages
 
