@@ -67,6 +67,9 @@ class CameraModel:
         if len(coeffs) not in _N_COEFFS[model] and not (model == "none" and all(c == 0 for c in coeffs)):
             raise InputError(f"camera {self.source or ''}: {model} distortion needs {_N_COEFFS[model]} "
                              f"coefficients, got {len(coeffs)}")
+        if model == "radtan" and all(c == 0.0 for c in coeffs):
+            model = "none"  # radtan with zero coefficients is the pinhole (equidistant with zeros is not)
+            object.__setattr__(self, "distortion", model)
         object.__setattr__(self, "coeffs", coeffs if model != "none" else ())
         for name in ("width", "height"):
             v = getattr(self, name)

@@ -83,6 +83,23 @@ class SyntheticSequence(Sequence):
     imu_rate_hz: float
     preset: str
     replay_start_s: float | None
+    #: stereo (``stereo_baseline_m``): right camera <- left camera, and the right frame loader
+    T_right_left: NDArray[np.float64] | None = None
+    load_right_rgb = None
+
+    @property
+    def camera(self):
+        """The rendering camera as a :class:`~dbvio_runtime.camera.CameraModel` (OpenCV pixel convention).
+
+        The renderer casts pixel ``(u, v)`` through ``K^-1 [u + 0.5, v + 0.5, 1]`` (corner origin);
+        OpenCV, Kalibr and EuRoC put pixel centres at integers, hence the half-pixel shift.
+        """
+        from dbvio_runtime.camera import CameraModel
+
+        K = self.K.copy()
+        K[0, 2] -= 0.5
+        K[1, 2] -= 0.5
+        return CameraModel.pinhole(K, self.image_size, source=f"synthetic {self.name}")
 
 
 def intrinsics(height: int, width: int, focal_per_width: float) -> NDArray[np.float64]:
@@ -148,10 +165,14 @@ def make_sequence(
     name: str | None = None,
     depth_degradation: DepthDegradation | None = None,
     speed_scale: float = 1.0,
+    stereo_baseline_m: float | None = None,
 ) -> SyntheticSequence:
     """One synthetic run (see the module docstring for the presets); frames render lazily.
 
     ``speed_scale``: faster / slower motion, see :func:`make_trajectory`.
+
+    ``stereo_baseline_m``: also render a right camera (same intrinsics, ``baseline`` metres along
+    the left camera's x axis, rectified): ``seq.load_right_rgb(i)``, ``seq.T_right_left``.
 
     ``depth_degradation`` (default none: exact metric depth) degrades every depth map from
     ``seed`` and the frame index (:mod:`.depth_degrade`); ``seq.depth_scale`` is its factor.
@@ -188,6 +209,19 @@ def make_sequence(
             cache[i] = (rgb, depth)
         return cache[i]
 
+    right_cache: dict[int, NDArray] = {}
+    T_rl = None
+    if stereo_baseline_m is not None:
+        if not stereo_baseline_m > 0:
+            raise InputError(f"stereo_baseline_m must be > 0, got {stereo_baseline_m}")
+        T_rl = se3_from_rt(np.eye(3), np.array([-float(stereo_baseline_m), 0.0, 0.0]))
+    T_lr = None if T_rl is None else se3_from_rt(np.eye(3), np.array([float(stereo_baseline_m), 0.0, 0.0]))
+
+    def render_right(i: int) -> NDArray:
+        if i not in right_cache:
+            right_cache[i] = render_frame(scene, T_wc[i] @ T_lr, K, height, width, float(gains[i]))[0]
+        return right_cache[i]
+
     seq = SyntheticSequence(
         name=name or f"{preset}_s{seed}",
         times_s=times,
@@ -203,5 +237,7 @@ def make_sequence(
     seq.trajectory, seq.scene = traj, scene
     seq.gyro_bias_rad_s, seq.acc_bias_m_s2 = imu.gyro_bias_rad_s, imu.acc_bias_m_s2
     seq.frame_rate_hz, seq.imu_rate_hz, seq.preset, seq.replay_start_s = fps, fps * kpf, preset, replay_start
+    if T_rl is not None:
+        seq.T_right_left, seq.load_right_rgb = T_rl, render_right
     seq.depth_scale = 1.0 if depth_degradation is None else sequence_depth_scale(depth_degradation, seed)
     return seq

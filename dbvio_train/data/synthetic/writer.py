@@ -4,7 +4,10 @@
 
     <out>/mav0/cam0/data.csv            #timestamp [ns],filename
     <out>/mav0/cam0/data/<ns>.png       RGB frames (PNG, written as OpenCV BGR)
-    <out>/mav0/cam0/sensor.yaml         intrinsics [fu, fv, cu, cv], resolution [W, H], T_BS (= T_body_cam)
+    <out>/mav0/cam0/sensor.yaml         intrinsics [fu, fv, cu, cv] (OpenCV pixel centres), resolution [W, H],
+                                        T_BS (= T_body_cam)
+    <out>/mav0/cam1/...                 stereo sequences (``stereo_baseline_m``): the right camera, same layout,
+                                        T_BS = T_body_cam @ inv(T_right_left)
     <out>/mav0/depth0/data.csv          #timestamp [ns],filename
     <out>/mav0/depth0/data/<ns>.npy     float32 (H, W) metric z-depth in METRES, 0 = no depth (sky)
     <out>/mav0/imu0/data.csv            #timestamp [ns], w_RS_S xyz [rad s^-1], a_RS_S xyz [m s^-2]
@@ -35,16 +38,26 @@ def _yaml_matrix(T: np.ndarray) -> str:
     return f"T_BS:\n  cols: 4\n  rows: 4\n  data: [{vals}]\n"
 
 
+def _camera_yaml(seq: Sequence, T_BS: np.ndarray) -> str:
+    """A EuRoC camera sensor.yaml; intrinsics in OpenCV's pixel convention (``seq.camera`` when it has one)."""
+    cam = getattr(seq, "camera", None)
+    K = cam.K if cam is not None else seq.K
+    h, w = seq.image_size
+    return ("sensor_type: camera\ncomment: dbvio synthetic camera (pinhole, no distortion), RGB PNG\n"
+            + _yaml_matrix(T_BS)
+            + f"rate_hz: {1.0 / np.median(np.diff(seq.times_s)):.6g}\nresolution: [{w}, {h}]\ncamera_model: pinhole\n"
+            + f"intrinsics: [{K[0, 0]:.12g}, {K[1, 1]:.12g}, {K[0, 2]:.12g}, {K[1, 2]:.12g}]\n"
+            + "distortion_model: radial-tangential\ndistortion_coefficients: [0.0, 0.0, 0.0, 0.0]\n")
+
+
 def write_euroc(seq: Sequence, out_dir: str | Path, time_offset_s: float = 0.0, progress: bool = False) -> Path:
-    """Write ``seq`` under ``out_dir/mav0``; returns ``out_dir``."""
+    """Write ``seq`` under ``out_dir/mav0`` (and ``cam1`` when it is stereo); returns ``out_dir``."""
     out = Path(out_dir)
     mav = out / "mav0"
     cam, dep, imu_dir, gt = mav / "cam0", mav / "depth0", mav / "imu0", mav / "state_groundtruth_estimate0"
     for p in (cam / "data", imu_dir, gt):
         p.mkdir(parents=True, exist_ok=True)
     ts = _ns(seq.times_s + time_offset_s)
-    h, w = seq.image_size
-    K = seq.K
     rng = range(len(seq))
     if progress:
         from tqdm import tqdm
@@ -53,8 +66,14 @@ def write_euroc(seq: Sequence, out_dir: str | Path, time_offset_s: float = 0.0, 
     has_depth = seq.has_depth
     if has_depth:
         (dep / "data").mkdir(parents=True, exist_ok=True)
+    right = getattr(seq, "load_right_rgb", None)
+    cam1 = mav / "cam1"
+    if right is not None:
+        (cam1 / "data").mkdir(parents=True, exist_ok=True)
     for i in rng:
         cv2.imwrite(str(cam / "data" / f"{ts[i]}.png"), np.ascontiguousarray(seq.load_rgb(i)[:, :, ::-1]))
+        if right is not None:
+            cv2.imwrite(str(cam1 / "data" / f"{ts[i]}.png"), np.ascontiguousarray(right(i)[:, :, ::-1]))
         if has_depth:
             np.save(dep / "data" / f"{ts[i]}.npy", np.asarray(seq.load_depth(i), dtype=np.float32))
     rows = "".join(f"{t},{t}.png\n" for t in ts)
@@ -63,13 +82,10 @@ def write_euroc(seq: Sequence, out_dir: str | Path, time_offset_s: float = 0.0, 
         (dep / "data.csv").write_text("#timestamp [ns],filename\n" + "".join(f"{t},{t}.npy\n" for t in ts))
         (dep / "sensor.yaml").write_text("sensor_type: depth\ncomment: float32 .npy, metres, z-depth, 0 = no depth\n"
                                          + _yaml_matrix(seq.T_bc))
-    (cam / "sensor.yaml").write_text(
-        "sensor_type: camera\ncomment: dbvio synthetic camera (pinhole, no distortion), RGB PNG\n"
-        + _yaml_matrix(seq.T_bc)
-        + f"rate_hz: {1.0 / np.median(np.diff(seq.times_s)):.6g}\nresolution: [{w}, {h}]\ncamera_model: pinhole\n"
-        + f"intrinsics: [{K[0, 0]:.12g}, {K[1, 1]:.12g}, {K[0, 2]:.12g}, {K[1, 2]:.12g}]\n"
-        + "distortion_model: radial-tangential\ndistortion_coefficients: [0.0, 0.0, 0.0, 0.0]\n"
-    )
+    (cam / "sensor.yaml").write_text(_camera_yaml(seq, seq.T_bc))
+    if right is not None:
+        (cam1 / "data.csv").write_text("#timestamp [ns],filename\n" + rows)
+        (cam1 / "sensor.yaml").write_text(_camera_yaml(seq, seq.T_bc @ se3_inverse(seq.T_right_left)))
     imu = seq.imu
     lines = [f"{t},{r[1]:.12g},{r[2]:.12g},{r[3]:.12g},{r[4]:.12g},{r[5]:.12g},{r[6]:.12g}\n"
              for t, r in zip(_ns(imu[:, 0] + time_offset_s), imu)]
