@@ -17,12 +17,12 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import platform
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from .cpu import cpu_signature
 from .manifest import GraphSpec, sha256_file
 
 #: environment variable naming the cache folder (default: ``$XDG_CACHE_HOME/dbvio/ort`` or ``~/.cache/dbvio/ort``)
@@ -34,20 +34,6 @@ def default_cache_dir() -> Path:
         return Path(os.environ[CACHE_ENV])
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return Path(base) / "dbvio" / "ort"
-
-
-def cpu_signature() -> str:
-    """Architecture plus the CPU feature flags (Linux: /proc/cpuinfo), which decide the kernels."""
-    flags = ""
-    try:
-        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
-            for line in f:
-                if line.startswith(("flags", "Features")):
-                    flags = " ".join(sorted(line.split(":", 1)[1].split()))
-                    break
-    except OSError:
-        flags = platform.processor()
-    return f"{platform.machine()}|{flags}"
 
 
 def cache_key(spec: GraphSpec, providers: Sequence[str]) -> str:

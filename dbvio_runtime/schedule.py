@@ -14,7 +14,6 @@ model without depth or with a single LSTM schedules itself.
 from __future__ import annotations
 
 import itertools
-import os
 import weakref
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -23,6 +22,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from .cpu import physical_cores
 from .manifest import RUNTIME_INPUTS, Manifest
 
 #: the graphs that carry the step's FLOPs; every other graph is small (memory- or latency-bound)
@@ -57,13 +57,10 @@ def graph_levels(manifest: Manifest) -> tuple[tuple[str, ...], ...]:
 
 
 def resolve_threads(threads: int | None) -> int:
-    """The core budget: ``threads`` or, when None, the CPUs this process may run on."""
+    """The core budget: ``threads`` or, when None, the physical cores this process may run on."""
     if threads is not None:
         return threads
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover - not Linux
-        return max(1, os.cpu_count() or 1)
+    return physical_cores()
 
 
 def thread_plan(levels: Sequence[Sequence[str]], threads: int | None, small_graph_threads: int | None,

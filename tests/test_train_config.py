@@ -83,13 +83,40 @@ def test_dict_round_trip_and_lr_schedule():
     assert [s.lr_at_epoch(e) for e in (0, 39, 40, 79, 80, 200)] == [1e-4, 1e-4, 5e-5, 5e-5, 1e-5, 1e-5]
 
 
-def test_stage_bf16_switch_overrides_the_config():
-    """The demo trains stage 1 in bf16 (fast backward through the encoders) and the frozen stages in fp32."""
+def test_stage_amp_overrides_the_config():
+    """The demo trains stage 1 with amp = auto (bf16 where native) and the frozen stages in fp32."""
     cfg = load_config(CONFIGS / "demo.toml")
-    assert cfg.amp_bf16 is True
-    assert [s.uses_bf16(cfg.amp_bf16) for s in cfg.stages] == [True, False, False]
+    assert cfg.amp == "auto"
+    assert [s.amp_mode(cfg.amp) for s in cfg.stages] == ["auto", "fp32", "fp32"]
     d = cfg.to_dict()
-    assert [s["amp_bf16"] for s in d["stages"]] == [None, False, False]
-    d["stages"][0]["amp_bf16"] = "yes"
-    with pytest.raises(ConfigError, match="amp_bf16"):
+    assert [s["amp"] for s in d["stages"]] == [None, "fp32", "fp32"]
+    d["stages"][0]["amp"] = "yes"
+    with pytest.raises(ConfigError, match="amp"):
         TrainConfig.from_dict(d).validate()
+
+
+def test_legacy_amp_bf16_key_maps_to_amp():
+    """Configs and checkpoints written before ``amp`` keep loading, with the same meaning."""
+    d = load_config(CONFIGS / "demo.toml").to_dict()
+    d.pop("amp")
+    d["amp_bf16"] = True
+    d["stages"][1].pop("amp")
+    d["stages"][1]["amp_bf16"] = False
+    cfg = TrainConfig.from_dict(d)
+    assert cfg.amp == "bf16" and cfg.stages[1].amp == "fp32"
+    d["amp"] = "fp32"
+    with pytest.raises(ConfigError, match="not both"):
+        TrainConfig.from_dict(d)
+
+
+@pytest.mark.parametrize("flags, expected", [({"avx512f", "avx512bw"}, False), ({"avx512f", "avx512_bf16"}, True),
+                                             ({"amx_bf16", "amx_tile"}, True), (set(), False)])
+def test_auto_amp_is_bf16_only_where_the_cpu_has_it(monkeypatch, flags, expected):
+    from dbvio_runtime import cpu
+    from dbvio_train.train.config import resolve_amp
+
+    monkeypatch.setattr(cpu, "cpu_flags", lambda: frozenset(flags))
+    assert resolve_amp("auto", "cpu") is expected
+    assert resolve_amp("bf16", "cpu") is True and resolve_amp("fp32", "cpu") is False
+    with pytest.raises(ConfigError):
+        resolve_amp("fp16", "cpu")

@@ -119,10 +119,13 @@ def test_resume_mid_epoch_with_workers(sequences, tmp_path):
 
 
 def test_bf16_autocast_trains(sequences, tmp_path):
-    raw = tiny_raw(amp_bf16=True)
+    raw = tiny_raw(amp="bf16")
     raw["stages"] = raw["stages"][:1]
     res = train(TrainConfig.from_dict(raw), tmp_path, sequences, progress=False)
     assert len(res.history) == 2 and all(np.isfinite(r["loss"]) for r in res.history)
+    # the run's metadata says what precision each stage really trained in
+    meta = load_checkpoint_dict(res.checkpoint_path)["meta"]
+    assert meta["precision"] == {raw["stages"][0]["name"]: {"amp": "bf16", "bf16": True}}
 
 
 def test_predict_sequence_carries_state_and_is_window_independent(straight, sequences):

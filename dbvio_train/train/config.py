@@ -23,6 +23,9 @@ DATASET_KINDS = ("synthetic", "kitti", "euroc")
 DECODERS = ("single", "dual")
 MODEL_PRESETS = ("paper", "small")
 DEVICES = ("cpu", "cuda")
+#: mixed precision: ``auto`` = bf16 autocast only where the device computes bf16 natively
+#: (CPU: ``amx_bf16``/``avx512_bf16``; CUDA: ``torch.cuda.is_bf16_supported()``), else fp32
+AMP_MODES = ("auto", "bf16", "fp32")
 
 
 class ConfigError(DataFormatError):
@@ -91,13 +94,13 @@ class StageConfig:
     alpha: float = 100.0
     lambda1: float = 0.0
     lambda2: float = 0.0
-    #: bf16 autocast for this stage (None: the config's ``amp_bf16``).  It pays where the
-    #: backward runs through the encoders; a frozen-front-end stage can be faster in fp32
-    amp_bf16: bool | None = None
+    #: mixed precision of this stage (one of :data:`AMP_MODES`; None: the config's ``amp``).  bf16
+    #: pays where the backward runs through the encoders; a frozen-front-end stage can be faster in fp32
+    amp: str | None = None
 
     def validate(self, where: str) -> None:
-        if self.amp_bf16 is not None and not isinstance(self.amp_bf16, bool):
-            raise ConfigError(f"{where}.amp_bf16 must be true, false or absent, got {self.amp_bf16!r}")
+        if self.amp is not None:
+            _choice(self.amp, AMP_MODES, f"{where}.amp")
         if not self.name or not self.name.replace("_", "").replace("-", "").isalnum():
             raise ConfigError(f"{where}.name must be a non-empty identifier, got {self.name!r}")
         _choice(self.decoder, DECODERS, f"{where}.decoder")
@@ -119,9 +122,9 @@ class StageConfig:
             if getattr(self, k) < 0:
                 raise ConfigError(f"{where}.{k} must be >= 0")
 
-    def uses_bf16(self, default: bool) -> bool:
-        """Whether this stage trains under bf16 autocast (its own switch, else the config's)."""
-        return default if self.amp_bf16 is None else self.amp_bf16
+    def amp_mode(self, default: str) -> str:
+        """This stage's mixed-precision mode (its own, else the config's ``default``)."""
+        return default if self.amp is None else self.amp
 
     def lr_at_epoch(self, epoch: int) -> float:
         """Piecewise-constant learning rate of the stage at ``epoch`` (0-based)."""
@@ -143,7 +146,7 @@ class TrainConfig:
     seq_len: int = 11  # frames per training window (seq_len - 1 relative poses)
     grad_clip_norm: float = 5.0  # 0 = off
     seed: int = 0
-    amp_bf16: bool = False  # bf16 autocast of the forward pass (CPU or CUDA); the loss stays fp32
+    amp: str = "auto"  # bf16 autocast of the forward pass (see AMP_MODES); the loss stays fp32
     device: str = "cpu"  # "cpu" | "cuda" (under torchrun: cuda:LOCAL_RANK, nccl)
     num_workers: int = 0
     checkpoint_every_steps: int = 0  # 0 = at the end of every epoch only
@@ -162,6 +165,7 @@ class TrainConfig:
         for i, s in enumerate(self.stages):
             s.validate(f"{where}.stages[{i}]")
         _choice(self.device, DEVICES, f"{where}.device")
+        _choice(self.amp, AMP_MODES, f"{where}.amp")
         _positive(self.batch_size, f"{where}.batch_size")
         if self.seq_len < 2:
             raise ConfigError(f"{where}.seq_len must be >= 2 (frames per window), got {self.seq_len}")
@@ -193,7 +197,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, raw: Mapping[str, Any], where: str = "config") -> "TrainConfig":
-        raw = dict(raw)
+        raw = _legacy_amp(raw, where)
         data = _build(DataConfig, raw.pop("data", {}), f"{where}.data")
         model = raw.pop("model", {"preset": "small"})
         if not isinstance(model, Mapping):
@@ -201,7 +205,8 @@ class TrainConfig:
         stages_raw = raw.pop("stages", None)
         if not isinstance(stages_raw, list) or not stages_raw:
             raise ConfigError(f"{where}: at least one [[stages]] table is required")
-        stages = tuple(_build(StageConfig, s, f"{where}.stages[{i}]") for i, s in enumerate(stages_raw))
+        stages = tuple(_build(StageConfig, _legacy_amp(s, f"{where}.stages[{i}]"), f"{where}.stages[{i}]")
+                       for i, s in enumerate(stages_raw))
         cfg = _build(cls, raw, where, data=data, model=dict(model), stages=stages)
         cfg.validate(where)
         return cfg
@@ -225,7 +230,40 @@ def load_config(path: str | Path) -> TrainConfig:
         raise
 
 
+def resolve_amp(mode: str, device_type: str) -> bool:
+    """Whether ``mode`` means bf16 autocast on this machine's ``device_type`` ("cpu" | "cuda").
+
+    ``auto`` asks the hardware: emulated bf16 on a CPU without it trains at ~0.67x fp32
+    (measured on an AVX-512 CPU without ``avx512_bf16``), so it is bf16 only where native.
+    """
+    _choice(mode, AMP_MODES, "amp")
+    if mode != "auto":
+        return mode == "bf16"
+    if device_type == "cuda":
+        import torch
+
+        return bool(torch.cuda.is_bf16_supported())
+    from dbvio_runtime.cpu import has_native_bf16
+
+    return has_native_bf16()
+
+
 # --- helpers -------------------------------------------------------------------------------
+
+
+def _legacy_amp(raw: Any, where: str) -> Any:
+    """Configs (and checkpoints) written before ``amp`` said ``amp_bf16 = true|false``: map it."""
+    if not isinstance(raw, Mapping) or "amp_bf16" not in raw:
+        return dict(raw) if isinstance(raw, Mapping) else raw
+    raw = dict(raw)
+    old = raw.pop("amp_bf16")
+    if "amp" in raw:
+        raise ConfigError(f"{where}: give amp or the older amp_bf16, not both")
+    if old is not None:
+        if not isinstance(old, bool):
+            raise ConfigError(f"{where}.amp_bf16 must be true, false or absent, got {old!r}")
+        raw["amp"] = "bf16" if old else "fp32"
+    return raw
 
 
 def _build(cls, raw: Any, where: str, **given: Any):

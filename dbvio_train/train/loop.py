@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import logging
 import math
 import random
 import time
@@ -37,13 +38,14 @@ from dbvio_runtime.errors import DbvioRuntimeError
 
 from . import ddp as ddp_mod
 from .checkpoint import capture_rng_state, git_commit, load_checkpoint_dict, remove_stale_temp_files, restore_rng_state, save_checkpoint
-from .config import ConfigError, StageConfig, TrainConfig
+from .config import ConfigError, StageConfig, TrainConfig, resolve_amp
 from .stages import apply_stage, make_optimizer, make_scheduler
 
 CHECKPOINT_DIR = "checkpoints"
 LAST_CHECKPOINT = "last.pt"
 FINAL_CHECKPOINT = "final.pt"
 METRICS_CSV = "metrics.csv"
+_LOG = logging.getLogger("dbvio_train")
 
 
 class TrainingError(DbvioRuntimeError):
@@ -387,7 +389,12 @@ def _run_stage(
         restore_rng_state(states[ctx.rank] if ctx.rank < len(states) else states[0])
     loss_fn = loss_cls(alpha=stage.alpha, lambda1=stage.lambda1, lambda2=stage.lambda2)
     device = next(model.parameters()).device
-    autocast = torch.autocast(device.type, dtype=torch.bfloat16) if stage.uses_bf16(cfg.amp_bf16) else nullcontext()
+    amp = stage.amp_mode(cfg.amp)
+    use_bf16 = resolve_amp(amp, device.type)
+    meta.setdefault("precision", {})[stage.name] = {"amp": amp, "bf16": use_bf16}
+    if ctx.is_main:
+        _LOG.info("stage %s: amp=%s -> %s on %s", stage.name, amp, "bf16 autocast" if use_bf16 else "fp32", device.type)
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16) if use_bf16 else nullcontext()
     bar = None
     if progress and ctx.is_main:
         from tqdm.auto import tqdm
@@ -459,20 +466,31 @@ def _train_step(
     params: list, cfg: TrainConfig, autocast,
 ) -> dict[str, float]:
     """One optimiser step on one batch; returns the loss parts as floats."""
+    from dbvio_train.losses import gaussian_nll
+
     rgb, imu, target = batch["rgb"], batch["imu"], batch["rel_pose"]
     depth = batch["depth"] if mcfg.use_dgf else None
     phi = batch["phi"] if stage.use_age else torch.zeros_like(batch["phi"])
     if not mcfg.use_age:
         phi = None
     optimizer.zero_grad(set_to_none=True)
+    uncertain = bool(getattr(mcfg, "predict_uncertainty", False))
     with autocast:
-        pred, _ = net(rgb, depth, imu, phi, decoder=stage.decoder)
+        pred, *logvar, _ = net(rgb, depth, imu, phi, decoder=stage.decoder, return_logvar=uncertain)
     loss, parts = loss_fn(pred.float(), target)
-    loss.backward()
+    nll = gaussian_nll(pred, logvar[0], target) if uncertain else None
+    (loss if nll is None else loss + nll).backward()
     if cfg.grad_clip_norm > 0:
-        torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip_norm)
+        # the variance heads apart: their gradient must not change how the pose path is clipped
+        var_ids = {id(p) for p in model.variance_parameters()}
+        pose_params = [p for p in params if id(p) not in var_ids]
+        torch.nn.utils.clip_grad_norm_(pose_params, cfg.grad_clip_norm)
+        if len(pose_params) < len(params):
+            torch.nn.utils.clip_grad_norm_([p for p in params if id(p) in var_ids], cfg.grad_clip_norm)
     optimizer.step()
     scheduler.step()
-    out = {"loss": float(loss.detach())}
+    out = {"loss": float(loss.detach())}  # the paper's loss; the NLL is logged beside it
     out.update({f"loss_{k}": float(v) for k, v in parts.items() if k != "total"})
+    if nll is not None:
+        out["loss_nll"] = float(nll.detach())
     return out
