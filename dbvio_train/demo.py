@@ -71,10 +71,18 @@ class DemoPlan:
     #: speed randomisation of the training sequences only: the i-th car / replay sequence has
     #: its motion scaled by a factor spread evenly over this range (held-out ones: 1.0)
     train_speed_scales: tuple[float, float] = (0.5, 1.3)
+    #: wall-clock budget of the whole demo (None: train the configured steps whatever they cost).
+    #: Training gets what is left after the data and ``reserve_s`` (export + runtime evaluation:
+    #: 54 s on the 2-core AMX machine, ~3x that on the slower CPU measured); on a machine where
+    #: the configured steps would not fit, every stage is shortened by one factor
+    #: (:mod:`dbvio_train.train.budget`), recorded in results.json
+    budget_s: float | None = None
+    reserve_s: float = 150.0
 
 
 FULL = DemoPlan("demo.toml", 64, 128, train_car=7, train_replay=7, train_seconds=30.0, test_car=2, test_replay=2,
-                test_seconds=60.0, lengths_m=(100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0))
+                test_seconds=60.0, lengths_m=(100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0),
+                budget_s=900.0)
 QUICK = DemoPlan("demo_quick.toml", 32, 64, train_car=1, train_replay=1, train_seconds=5.0, test_car=1,
                  test_replay=0, test_seconds=12.0, lengths_m=(10.0, 20.0, 30.0, 40.0), calibration_pairs=4)
 #: replayed KITTI 00 windows: training ones start before this (s), held-out ones after it
@@ -179,6 +187,17 @@ def _write_trajectories(out: Path, name: str, times_s: np.ndarray, T: np.ndarray
     write_kitti(out / f"{name}.kitti.txt", T)
 
 
+def _environment() -> dict[str, Any]:
+    """The machine the numbers come from (they differ per CPU kind)."""
+    import os
+    import platform
+
+    from dbvio_runtime import cpu
+
+    return {"cpu": cpu.cpu_model(), "cpu_count": os.cpu_count(), "physical_cores": cpu.physical_cores(),
+            "cpu_flags": cpu.reported_flags(), "python": platform.python_version()}
+
+
 def _report(out: Path, plan: DemoPlan, results: dict, table: str, plots: dict[str, list[str]], timings: dict,
             commit: str, argv: list[str]) -> None:
     lines = [
@@ -196,8 +215,14 @@ def _report(out: Path, plan: DemoPlan, results: dict, table: str, plots: dict[st
         "Dead reckoning integrates the same IMU from the true initial pose and velocity.",
         "",
         "Timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()),
+        f"Machine: {results['environment']['cpu']} ({' '.join(results['environment']['cpu_flags'])}).",
         "",
     ]
+    budget = results.get("training_budget")
+    if budget:
+        lines[-1:-1] = [f"Training budget: {budget['budget_s']:.0f} s; the configured steps were predicted at "
+                        f"{budget['predicted_s']:.0f} s on this machine, so every stage ran "
+                        f"{budget['step_scale']:.2f} of its steps ({results['steps_per_stage']})."]
     for seq, files in plots.items():
         lines.append(f"## {seq}")
         lines += [f"![{Path(f).stem}]({f})" for f in files]
@@ -206,8 +231,12 @@ def _report(out: Path, plan: DemoPlan, results: dict, table: str, plots: dict[st
 
 
 def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool = True,
-             argv: list[str] | None = None) -> dict[str, Any]:
-    """Run the whole demo into ``out``; returns the content of ``results.json``."""
+             argv: list[str] | None = None, budget_s: float | None = -1.0) -> dict[str, Any]:
+    """Run the whole demo into ``out``; returns the content of ``results.json``.
+
+    ``budget_s``: the demo's wall-clock budget (-1: the plan's; None: no budget, train every
+    configured step).
+    """
     import torch
 
     from dbvio_runtime.trajectory_io import read_tum
@@ -221,6 +250,10 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     from export.to_onnx import export_model
 
     plan = QUICK if quick else FULL
+    if budget_s is None or budget_s >= 0:
+        from dataclasses import replace
+
+        plan = replace(plan, budget_s=budget_s)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
@@ -236,6 +269,16 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     # 2. training (staged)
     t = time.perf_counter()
     cfg = load_config(REPO_CONFIGS / plan.config)
+    budget = None
+    if plan.budget_s is not None:
+        from dbvio_train.train.budget import fit_to_budget
+
+        left_s = plan.budget_s - (time.perf_counter() - t0) - plan.reserve_s
+        cfg, budget = fit_to_budget(cfg, train_seqs, left_s)
+        timings["train_probe"] = time.perf_counter() - t
+        if progress:
+            print(f"training budget {left_s:.0f} s: predicted {budget.predicted_s:.0f} s for the configured steps, "
+                  f"step scale {budget.step_scale:.2f}")
     result = train(cfg, out / "train", train_sequences=train_seqs, progress=progress)
     model = result.model.eval()
     timings["train"] = time.perf_counter() - t
@@ -295,7 +338,10 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
         METHOD_LABELS[m]: {s: SequenceScores(v["t_rel_pct"], v["r_rel_deg_per_km"], v["ate_rmse_m"])
                            for s, v in per.items()} for m, per in scores.items()})
     results: dict[str, Any] = {"plan": asdict(plan), "commit": commit, "timings_s": timings,
-                               "held_out_sequences": [s.name for s in test_seqs]}
+                               "held_out_sequences": [s.name for s in test_seqs],
+                               "training_budget": budget.to_dict() if budget else None,
+                               "steps_per_stage": {s.name: s.epochs * (s.steps_per_epoch or 0) for s in cfg.stages},
+                               "environment": _environment()}
     for m, per in scores.items():
         results[m] = {
             "t_rel_pct": float(np.mean([v["t_rel_pct"] for v in per.values()])),
@@ -319,8 +365,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="the CI-sized run (tiny data and model, a few steps)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quiet", action="store_true", help="no progress bars / table on stdout")
+    ap.add_argument("--budget-s", type=float, default=-1.0,
+                    help="wall-clock budget of the whole demo in s (default: the plan's, 900 for the full demo; "
+                         "0 = none, train every configured step)")
     args = ap.parse_args(argv)
-    run_demo(args.out, quick=args.quick, seed=args.seed, progress=not args.quiet, argv=argv)
+    budget = None if args.budget_s == 0 else args.budget_s
+    run_demo(args.out, quick=args.quick, seed=args.seed, progress=not args.quiet, argv=argv, budget_s=budget)
     return 0
 
 

@@ -14,9 +14,15 @@ def test_quick_demo_end_to_end(tmp_path):
     from dbvio_train.demo import METHODS, main
 
     out = tmp_path / "demo"
-    assert main(["--out", str(out), "--quick", "--quiet"]) == 0
+    assert main(["--out", str(out), "--quick", "--quiet", "--budget-s", "3600"]) == 0
 
     results = json.loads((out / "results.json").read_text())
+    # the budget probe ran every stage and, with an hour to spare, left the configured steps alone
+    budget = results["training_budget"]
+    assert budget["step_scale"] == 1.0 and budget["budget_s"] > 3000
+    assert set(budget["seconds_per_step"]) == set(results["steps_per_stage"]) == {"frontend", "dual_age", "no_db"}
+    assert results["steps_per_stage"] == {"frontend": 3, "dual_age": 2, "no_db": 2}
+    assert results["environment"]["physical_cores"] >= 1
     for method in METHODS:
         for key in ("t_rel_pct", "r_rel_deg_per_km", "ate_rmse_m"):
             assert math.isfinite(results[method][key]), (method, key)

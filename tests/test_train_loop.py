@@ -210,3 +210,37 @@ def test_cuda_device_without_cuda_is_a_clear_error(sequences, tmp_path):
 
     with pytest.raises(TrainingError, match="no CUDA device"):
         train(TrainConfig.from_dict(tiny_raw(device="cuda")), tmp_path, sequences, progress=False)
+
+
+def test_budget_scales_every_stage_to_fit_and_keeps_the_schedule_shape(cfg):
+    from dbvio_train.train.budget import MIN_STEPS_PER_EPOCH, scale_stages, step_scale
+
+    sps = {"frontend": 0.5, "dual_age": 0.1}
+    steps = {"frontend": 1000, "dual_age": 500}  # 550 s predicted
+    assert step_scale(sps, steps, 600.0) == 1.0
+    assert step_scale(sps, steps, 275.0) == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="no time left"):
+        step_scale(sps, steps, -5.0)
+    big = TrainConfig.from_dict(tiny_raw(stages=[
+        {"name": "frontend", "decoder": "single", "epochs": 4, "steps_per_epoch": 200, "lr_schedule": [[0, 1e-3], [3, 1e-4]]},
+        {"name": "dual_age", "decoder": "dual", "freeze_frontend": True, "epochs": 2, "steps_per_epoch": 30,
+         "lr_schedule": [[0, 1e-3]]}]))
+    small = scale_stages(big, 0.25)
+    assert [s.steps_per_epoch for s in small.stages] == [50, MIN_STEPS_PER_EPOCH]
+    assert [(s.epochs, s.lr_schedule) for s in small.stages] == [(s.epochs, s.lr_schedule) for s in big.stages]
+    assert scale_stages(big, 1.0) is big
+
+
+def test_fit_to_budget_probes_each_stage_and_shortens_only_when_needed(cfg, sequences):
+    from dbvio_train.train.budget import fit_to_budget
+
+    same, plan = fit_to_budget(cfg, sequences, budget_s=1e6, probe_steps=2)
+    assert same == cfg and plan.step_scale == 1.0
+    assert set(plan.seconds_per_step) == {"frontend", "dual_age"} and all(v > 0 for v in plan.seconds_per_step.values())
+    assert plan.planned_steps == {"frontend": 2, "dual_age": 2}
+    # a budget of a quarter of the predicted time shortens the stage (probe noise is far below 4x)
+    big = TrainConfig.from_dict(tiny_raw(stages=[dict(tiny_raw()["stages"][0], steps_per_epoch=40)]))
+    _, probe = fit_to_budget(big, sequences, budget_s=1e6, probe_steps=2)
+    short, plan = fit_to_budget(big, sequences, budget_s=probe.predicted_s / 4, probe_steps=2)
+    assert plan.step_scale < 1.0
+    assert short.stages[0].steps_per_epoch < 40
