@@ -28,11 +28,16 @@ from .workload import SyntheticStream
 
 
 class TimedSession:
-    """A GraphSession that records the ``(start, end)`` wall-clock interval of every ``run``."""
+    """A GraphSession that records the ``(start, end)`` wall-clock interval of every ``run``.
+
+    ``last_feeds`` holds the inputs of the latest run (references, no copy), so another backend
+    can be compared with this one on exactly what the step fed it.
+    """
 
     def __init__(self, inner: GraphSession):
         self.inner = inner
         self.intervals: list[tuple[float, float]] = []
+        self.last_feeds: dict[str, Any] = {}
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.inner, name)
@@ -45,6 +50,7 @@ class TimedSession:
         t0 = time.perf_counter()
         out = self.inner.run(env)
         self.intervals.append((t0, time.perf_counter()))
+        self.last_feeds = {n: env[n] for n in self.inner.input_names}
         return out
 
 
@@ -71,12 +77,24 @@ class TimedOdometer:
 
     @classmethod
     def load(cls, model_dir: str | Path, threads: int | None = 2, seed: int = 0, parallel: bool = True,
-             graph_cache: Any = "auto") -> "TimedOdometer":
-        """The shipped session policy (``Odometer.from_dir``'s ``load_sessions``), each session timed."""
+             graph_cache: Any = "auto", backend: str = "onnxruntime") -> "TimedOdometer":
+        """The shipped session policy (``Odometer.from_dir``'s ``load_sessions``), each session timed.
+
+        ``backend="openvino"``: the same odometer and thread plan over
+        :class:`~dbvio_runtime.openvino_backend.OpenVinoSession` graphs.
+        """
         t0 = time.perf_counter()
         manifest = Manifest.load(model_dir, verify=False)
         opts = OdometerOptions(threads=threads, keep_trajectory=False, parallel=parallel, graph_cache=graph_cache)
-        sessions = {name: TimedSession(s) for name, s in load_sessions(manifest, opts).items()}
+        if backend == "onnxruntime":
+            raw = load_sessions(manifest, opts)
+        elif backend == "openvino":
+            from dbvio_runtime.openvino_backend import load_openvino_sessions
+
+            raw = load_openvino_sessions(manifest, opts)
+        else:
+            raise ValueError(f"backend must be 'onnxruntime' or 'openvino', got {backend!r}")
+        sessions = {name: TimedSession(s) for name, s in raw.items()}
         odo = Odometer(manifest, sessions, opts)
         load_s = time.perf_counter() - t0
         stream = SyntheticStream(manifest.input_height, manifest.input_width, seed=seed,

@@ -7,7 +7,8 @@ Writes ``DIR/bench.json`` (machine-readable; per config at least ``torch_eager_m
 and ``DIR/bench.md`` (the tables).  For each config a randomly initialised ``DBVIO`` (seed 0)
 is exported with the project's exporter (fp32 + ``int8/``; cached in ``--cache``), then
 
-* torch eager fp32, torch bf16 autocast, onnxruntime fp32 and int8 full steps are timed
+* torch eager fp32, torch bf16 autocast, onnxruntime fp32 and int8 (and, where openvino is
+  installed, OpenVINO fp32 and int8: :mod:`benchmarks.openvino_bench`) full steps are timed
   **interleaved in blocks** in this process (same threads: ``torch.set_num_threads`` and
   ORT ``intra_op_num_threads``), medians and p90 of the full step; the ORT steps are the
   shipped ``Odometer.step`` (pre-processing included), torch gets pre-processed tensors;
@@ -105,6 +106,7 @@ def _soak(model_dir: Path, steps: int, threads: int, graph_cache: str | Path = "
 
 def bench_config(name: str, args: argparse.Namespace, peak_gflops: float) -> dict[str, Any]:
     """All latency/FLOP/memory figures of one config."""
+    from benchmarks import openvino_bench
     from benchmarks.pipeline import TimedOdometer, time_preprocessing
     from benchmarks.timing import interleaved
     from benchmarks.torch_step import step_fn
@@ -129,6 +131,11 @@ def bench_config(name: str, args: argparse.Namespace, peak_gflops: float) -> dic
                 "ort_fp32_sequential": (model_dir, False), "ort_int8_sequential": (model_dir / "int8", False)}
     odos = {k: TimedOdometer.load(d, threads=args.threads, parallel=par, graph_cache=graph_cache)
             for k, (d, par) in variants.items()}
+    # the same graphs on OpenVINO (fp32; int8 QDQ; the lowered int8 where OpenVINO reads it)
+    ov_odos, ov_skipped = openvino_bench.load_variants(
+        {"openvino_fp32": model_dir, "openvino_int8": model_dir / QLINEARCONV, "openvino_int8_lowered": model_dir / "int8"},
+        args.threads, graph_cache)
+    odos.update(ov_odos)
     start = {k: o.start() for k, o in odos.items()}
     fns = {"torch_eager": step_fn(model), "torch_bf16": step_fn(model, bf16=True), **{k: o.step for k, o in odos.items()}}
     timings = interleaved(fns, args.repeats, block=args.block)
@@ -181,6 +188,7 @@ def bench_config(name: str, args: argparse.Namespace, peak_gflops: float) -> dic
         "flops_by_part_gflop": {k: round(v / 1e9, 4) for k, v in prof.flops.items()},
         "export_s": round(export_s, 1), "model_dir": str(model_dir),
     }
+    res.update(openvino_bench.results(odos, med, bd, ov_skipped, enc))
     return res
 
 
@@ -192,6 +200,8 @@ def _md_table(rows: list[list[str]], head: list[str]) -> str:
 
 def render_markdown(doc: dict[str, Any]) -> str:
     """The human-readable report of ``bench.json``."""
+    from benchmarks import openvino_bench
+
     env, out = doc["environment"], []
     out.append(f"# dbvio benchmark ({'quick' if doc['quick'] else 'full'})\n")
     out.append(f"{env['cpu']} · {env['cpu_count']} CPUs · threads {doc['threads']} · onnxruntime "
@@ -246,6 +256,7 @@ def render_markdown(doc: dict[str, Any]) -> str:
         out.append(f"graph schedule (same run): sequential policy fp32 {c['ort_fp32_sequential_ms']:.1f} ms "
                    f"({r['sequential_over_parallel_fp32']:.2f}x the parallel step), int8 "
                    f"{c['ort_int8_sequential_ms']:.1f} ms ({r['sequential_over_parallel_int8']:.2f}x)  ")
+        out.append(openvino_bench.render(c))
         q = c["breakdown"]["ort_int8_qlinearconv"]["graphs"]
         enc = ", ".join(f"{g} {q[g]['median_ms']:.1f} vs {i8['graphs'][g]['median_ms']:.1f}"
                         for g in ("rgb_encoder", "depth_encoder") if g in q)

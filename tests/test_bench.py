@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import subprocess
 import sys
@@ -77,6 +78,14 @@ def test_quick_benchmark_run_writes_report(tmp_path):
     md = (out / "bench.md").read_text()
     assert "| small |" in md and "torch bf16" in md
     assert small["ort_int8_qlinearconv_ms"] > 0 and "every conv a QLinearConv" in md
+    if importlib.util.find_spec("openvino") is not None:  # the OpenVINO columns (same run, same inputs)
+        for key in ("openvino_fp32_ms", "openvino_int8_ms"):
+            assert np.isfinite(small[key]) and small[key] > 0, key
+        assert 0.0 <= small["openvino_max_abs_diff"] < 1e-3 and small["openvino_int8_max_abs_diff"] < 1e-2
+        assert set(small["openvino_parity"]["openvino_fp32"]["graphs"]) == set(graphs)
+        assert small["encoders_ms"]["openvino_fp32"] > 0 and "OpenVINO" in md
+    else:
+        assert small["openvino_fp32_ms"] is None and small["openvino_skipped"]
 
 
 def test_conv_gemm_layer_benchmark_covers_every_encoder_layer():
