@@ -29,6 +29,7 @@ _LAZY = {
     "StepResult": ".odometer",
     "OdometerOptions": ".odometer",
     "Manifest": ".manifest",
+    "StepStatus": ".health",
 }
 
 __all__ = [

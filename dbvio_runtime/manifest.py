@@ -11,6 +11,10 @@ between ``export/`` (which writes it) and the runtime (which trusts nothing else
   (:data:`RUNTIME_INPUTS`), a recurrent state input, or an output of an earlier graph;
 * ``states``: the recurrent tensors (LSTM h/c per branch) -- input name, output name, shape;
 * ``pose_outputs``: the tensors concatenated (in order) into ``[rotvec(3), trans(3)]``;
+* ``uncertainty`` (optional, models with ``predict_uncertainty``): ``logvar_outputs``, the tensors
+  concatenated into the 6 log-variances of ``[rotvec, trans]``, and ``variance_scale``
+  ``{"rot", "trans"}``, the global factors calibrated on training data that multiply
+  ``exp(logvar)`` (1 before calibration; ``calibration`` says how they were found);
 * ``preprocessing`` (input size, RGB order, ``x/255-0.5``, depth normalisation and source),
   ``imu`` (samples per pair = k+1, rate hint), ``T_body_cam`` (4x4), ``meta`` (training info).
 
@@ -121,6 +125,10 @@ class Manifest:
     precision: str = "fp32"
     meta: dict[str, Any] = field(default_factory=dict)
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
+    #: tensors concatenated into the 6 log-variances of the pose outputs (empty: no uncertainty)
+    logvar_outputs: tuple[str, ...] = ()
+    #: calibrated factors on the predicted variances, (rotation, translation)
+    variance_scale: tuple[float, float] = (1.0, 1.0)
 
     # ------------------------------------------------------------------ access
     @property
@@ -350,6 +358,7 @@ def parse_manifest(doc: Any, root: Path) -> Manifest:
     if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
         raise ManifestError("manifest: T_body_cam rotation is not orthonormal with det +1")
 
+    logvars, vscale = _uncertainty(doc.get("uncertainty"))
     m = Manifest(
         root=root,
         format_version=version,
@@ -368,9 +377,25 @@ def parse_manifest(doc: Any, root: Path) -> Manifest:
         precision=str(doc.get("precision", "fp32")),
         meta=doc.get("meta", {}) if isinstance(doc.get("meta", {}), dict) else {},
         raw=doc,
+        logvar_outputs=logvars,
+        variance_scale=vscale,
     )
     _check_wiring(m)
     return m
+
+
+def _uncertainty(u: Any) -> tuple[tuple[str, ...], tuple[float, float]]:
+    """``(logvar_outputs, (rot, trans) variance scale)`` of the optional ``uncertainty`` section."""
+    if u is None:
+        return (), (1.0, 1.0)
+    names = _req(u, "logvar_outputs", list, "uncertainty")
+    if not names or not all(isinstance(n, str) for n in names):
+        raise ManifestError(f"manifest: uncertainty.logvar_outputs must be a non-empty list of names, got {names!r}")
+    sc = _req(u, "variance_scale", dict, "uncertainty")
+    scale = tuple(float(_req(sc, k, (int, float), "uncertainty.variance_scale")) for k in ("rot", "trans"))
+    if not all(0 < v < math.inf for v in scale):
+        raise ManifestError(f"manifest: uncertainty.variance_scale must be positive and finite, got {sc!r}")
+    return tuple(names), (scale[0], scale[1])
 
 
 def _check_wiring(m: Manifest) -> None:
@@ -395,16 +420,19 @@ def _check_wiring(m: Manifest) -> None:
             raise ManifestError(f"manifest: state {s.input!r} is not an input/output pair of graph {s.graph!r}")
         if ins[s.input].shape != s.shape or outs[s.output].shape != s.shape:
             raise ManifestError(f"manifest: state {s.input!r} shape {s.shape} disagrees with graph {s.graph!r}")
-    width = 0
-    for name in m.pose_outputs:
-        if not isinstance(name, str) or name not in produced:
-            raise ManifestError(f"manifest: pose output {name!r} is not produced by any graph")
-        spec = next(t for g in m.graphs for t in g.outputs if t.name == name)
-        if len(spec.shape) != 2 or not isinstance(spec.shape[1], int):
-            raise ManifestError(f"manifest: pose output {name!r} must have shape (batch, n), got {spec.shape}")
-        width += spec.shape[1]
-    if width != 6:
-        raise ManifestError(f"manifest: pose outputs {m.pose_outputs} give {width} values, expected 6 (rotvec, trans)")
+    for kind, names in (("pose", m.pose_outputs), ("log-variance", m.logvar_outputs)):
+        if kind != "pose" and not names:
+            continue
+        width = 0
+        for name in names:
+            if not isinstance(name, str) or name not in produced:
+                raise ManifestError(f"manifest: {kind} output {name!r} is not produced by any graph")
+            spec = next(t for g in m.graphs for t in g.outputs if t.name == name)
+            if len(spec.shape) != 2 or not isinstance(spec.shape[1], int):
+                raise ManifestError(f"manifest: {kind} output {name!r} must have shape (batch, n), got {spec.shape}")
+            width += spec.shape[1]
+        if width != 6:
+            raise ManifestError(f"manifest: {kind} outputs {names} give {width} values, expected 6 (rotvec, trans)")
 
 
 def sha256_file(path: str | Path) -> str:

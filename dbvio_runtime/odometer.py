@@ -31,6 +31,17 @@ Step contract
   is the caller's, or the gravity alignment of the first IMU block composed with ``R_bc``
   (then that block must not be empty).  No inference runs on the first frame.
 
+Every step also reports ``status`` (:class:`~dbvio_runtime.health.StepStatus` flags: IMU gap
+bridged, IMU saturated, frame dropped, low depth coverage, under/over-exposed, textureless;
+thresholds in :class:`OdometerOptions`) and, for models with uncertainty heads, ``covariance``
+(6x6 of ``[rotvec, trans]`` in the previous camera frame) and ``pose_covariance`` (propagated
+over the stream, :mod:`dbvio_runtime.uncertainty`).
+
+When to ``reset()``: after a step was refused (any :class:`DbvioRuntimeError` other than a bad
+call you can fix), after a gap longer than ``max_gap_s``, or when degraded steps (visual flags,
+``IMU_SATURATED``) persist; ``reset(keep_pose=True)`` restarts the stream from the last pose
+(and its covariance) so a downstream map sees no jump to the origin.
+
 Every argument is validated **before** any state changes; a bad call raises a specific
 :class:`~dbvio_runtime.errors.DbvioRuntimeError` subclass and leaves the odometer exactly as
 it was, so the next good call gives the result it would have given anyway.
@@ -60,15 +71,21 @@ from .errors import (
     TimestampError,
 )
 from .geometry import se3_exp_rt
+from .health import StepStatus, depth_coverage, frame_status, image_status, imu_status
 from .imu import DEFAULT_EDGE_TOLERANCE_S, AttitudeIntegrator, age_relative_rotation, gravity_alignment, resample_imu
 from .manifest import Manifest
 from .preprocess import check_depth_map, preprocess_depth, preprocess_rgb
 from .schedule import CONV_GRAPHS, GraphRunner, graph_levels, resolve_threads, thread_plan
+from .uncertainty import propagate_pose_covariance, step_covariance
 
 #: private keys of the step environment: what the preparation functions computed for the commit
 _NEW_RGB, _NEW_DEPTH, _AGE = "_new_rgb", "_new_depth", "_age_window"
+_IMG_STATUS, _COVERAGE = "_image_status", "_depth_coverage"
+#: frame intervals remembered for the FRAME_DROPPED check (their median is the nominal one)
+_RECENT_INTERVALS = 15
 
-__all__ = ["CONV_GRAPHS", "Odometer", "OdometerOptions", "OdometerState", "StepResult", "load_sessions"]
+__all__ = ["CONV_GRAPHS", "Odometer", "OdometerOptions", "OdometerState", "StepResult", "StepStatus",
+           "load_sessions"]
 
 
 def load_sessions(manifest: Manifest, opts: "OdometerOptions") -> dict[str, Any]:
@@ -121,6 +138,27 @@ class OdometerOptions:
     max_abs_acc_m_s2: float = 10_000.0
     #: keep the accumulated trajectory in memory for :meth:`Odometer.write_trajectory`
     keep_trajectory: bool = True
+    # ---- health flags (StepResult.status, dbvio_runtime.health); they never refuse a step
+    #: IMU_GAP_BRIDGED: a gap between IMU samples of the interval longer than this many times
+    #: their median spacing (shorter than max_imu_gap_s, else the step is refused)
+    imu_gap_factor: float = 2.5
+    #: IMU_SATURATED: any gyro axis |w| >= this (rad/s; default just under a +-2000 deg/s range) ...
+    gyro_saturation_rad_s: float = 34.0
+    #: ... or any accelerometer axis |a| >= this (m/s^2; default just under +-16 g): set both to your IMU's range
+    acc_saturation_m_s2: float = 156.0
+    #: FRAME_DROPPED: the frame interval exceeds this many times the median of the last 15
+    frame_drop_factor: float = 1.5
+    #: LOW_DEPTH_COVERAGE: fewer valid (finite, > 0) depth pixels than this fraction (models with depth)
+    min_depth_coverage: float = 0.2
+    #: UNDEREXPOSED: more than max_dark_fraction of the (network-size) frame's grey values <= dark_level
+    dark_level: float = 10.0
+    max_dark_fraction: float = 0.6
+    #: OVEREXPOSED: more than max_bright_fraction of them >= bright_level (grey levels 0-255)
+    bright_level: float = 245.0
+    max_bright_fraction: float = 0.6
+    #: TEXTURELESS: mean absolute difference of neighbouring grey values (network-size frame,
+    #: sub-sampled to <= 4096 pixels) below this many grey levels
+    min_texture: float = 1.0
 
     def resolved_graph_cache(self) -> Path | None:
         if self.graph_cache is None:
@@ -149,6 +187,15 @@ class OdometerOptions:
         tol = self.edge_tolerance_s
         if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not (0 <= tol < float("inf")):
             raise InputError(f"OdometerOptions.edge_tolerance_s must be >= 0, got {tol!r}")
+        for name in ("imu_gap_factor", "gyro_saturation_rad_s", "acc_saturation_m_s2", "frame_drop_factor",
+                     "min_texture", "dark_level", "bright_level", "min_depth_coverage", "max_dark_fraction",
+                     "max_bright_fraction"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 <= v < float("inf")):
+                raise InputError(f"OdometerOptions.{name} must be a finite number >= 0, got {v!r}")
+        for name in ("min_depth_coverage", "max_dark_fraction", "max_bright_fraction"):
+            if getattr(self, name) > 1:
+                raise InputError(f"OdometerOptions.{name} is a fraction in [0, 1], got {getattr(self, name)!r}")
         if isinstance(self.max_imu_samples, bool) or not isinstance(self.max_imu_samples, int) \
                 or self.max_imu_samples < 2:
             raise InputError(f"OdometerOptions.max_imu_samples must be an int >= 2, got {self.max_imu_samples!r}")
@@ -165,6 +212,16 @@ class StepResult:
     attitude: NDArray[np.float64]  #: 3x3 AGE attitude R_world_cam (gravity-aligned world)
     rotvec: NDArray[np.float64]  #: network rotation output (rad), so(3) log of delta's rotation
     trans: NDArray[np.float64]  #: network translation output (m)
+    #: 6x6 covariance of [rotvec, trans] (rad^2, m^2; previous camera frame, rotation first), SPD;
+    #: None for models without uncertainty heads; zeros on the first frame (see dbvio_runtime.uncertainty)
+    covariance: NDArray[np.float64] | None = None
+    #: 6x6 covariance of the pose's right perturbation [omega, v] (current camera frame), first-order
+    #: propagation over the stream since the last reset (dbvio_runtime.uncertainty)
+    pose_covariance: NDArray[np.float64] | None = None
+    #: input health flags of this step (StepStatus.OK when none)
+    status: StepStatus = StepStatus.OK
+    #: fraction of valid depth pixels of this frame (None for models without depth)
+    depth_coverage: float | None = None
 
 
 @dataclass(frozen=True)
@@ -184,6 +241,8 @@ class OdometerState:
     pose: NDArray[np.float64]
     times_s: tuple[float, ...] = field(default=())
     poses: tuple[NDArray[np.float64], ...] = field(default=())
+    pose_covariance: NDArray[np.float64] | None = None
+    recent_intervals: tuple[float, ...] = field(default=())
 
 
 def _asarray(x: object, name: str) -> NDArray:
@@ -213,6 +272,10 @@ class Odometer:
         self.depth_source = depth_source
         self._k1 = manifest.imu_samples
         self._h, self._w = manifest.input_height, manifest.input_width
+        self._uncertain = bool(manifest.logvar_outputs)
+        self._pose = np.eye(4)  # reset() below keeps these when asked to (not on construction)
+        self._pose_cov = np.zeros((6, 6))
+        self._times, self._poses = [], []
         self._R_bc = manifest.R_bc
         self._model_id = manifest.raw.get("model_id") or "|".join(g.sha256 for g in manifest.graphs)
         workers = resolve_threads(self.options.threads) if self.options.parallel else 1
@@ -254,8 +317,17 @@ class Odometer:
         return {n: s.providers for n, s in self._sessions.items()}
 
     # ------------------------------------------------------------------ state
-    def reset(self) -> None:
-        """Back to before the first frame (a new stream)."""
+    def reset(self, keep_pose: bool = False) -> None:
+        """Back to before the first frame (a new stream): recurrent state, AGE, IMU tail cleared.
+
+        ``keep_pose=True``: the last pose (and its covariance) becomes the new stream's origin and the
+        recorded trajectory is kept, so a downstream map sees no jump; otherwise the origin is identity.
+        Call it after a refused step you cannot fix by skipping, or when degraded steps persist
+        (see the module docstring and :mod:`dbvio_runtime.health`).
+        """
+        origin = self._pose.copy() if keep_pose else np.eye(4)
+        origin_cov = self._pose_cov.copy() if keep_pose else np.zeros((6, 6))
+        times, poses = (self._times, self._poses) if keep_pose else ([], [])
         self._initialised = False
         self._index = 0
         self._last_time_s: float | None = None
@@ -265,9 +337,11 @@ class Odometer:
         self._hidden = {s.input: np.zeros(s.concrete_shape(1), dtype=np.float32) for s in self.manifest.states}
         self._age = AttitudeIntegrator(self._R_bc, np.eye(3))
         self._imu_tail = np.empty((0, 7))
-        self._pose = np.eye(4)
-        self._times: list[float] = []
-        self._poses: list[NDArray[np.float64]] = []
+        self._pose = origin
+        self._pose_cov = origin_cov
+        self._intervals: tuple[float, ...] = ()
+        self._times: list[float] = times
+        self._poses: list[NDArray[np.float64]] = poses
 
     def state(self) -> OdometerState:
         """A deep copy of the streaming state (restore it with :meth:`load_state`)."""
@@ -279,6 +353,7 @@ class Odometer:
             hidden={k: v.copy() for k, v in self._hidden.items()}, attitude=self._age.attitude.copy(),
             imu_tail=self._imu_tail.copy(), pose=self._pose.copy(),
             times_s=tuple(self._times), poses=tuple(p.copy() for p in self._poses),
+            pose_covariance=self._pose_cov.copy(), recent_intervals=self._intervals,
         )
 
     def load_state(self, s: OdometerState) -> None:
@@ -292,7 +367,8 @@ class Odometer:
             raise StateError("state snapshot's hidden tensors do not match this model")
         if s.initialised and (s.prev_rgb is None or np.shape(s.prev_rgb) != (3, self._h, self._w)):
             raise StateError("state snapshot's previous frame does not match this model")
-        if np.shape(s.attitude) != (3, 3) or np.shape(s.pose) != (4, 4) or np.ndim(s.imu_tail) != 2:
+        if np.shape(s.attitude) != (3, 3) or np.shape(s.pose) != (4, 4) or np.ndim(s.imu_tail) != 2 \
+                or (s.pose_covariance is not None and np.shape(s.pose_covariance) != (6, 6)):
             raise StateError("state snapshot is malformed")
         self._initialised = s.initialised
         self._index = s.index
@@ -306,6 +382,8 @@ class Odometer:
         self._pose = np.array(s.pose, dtype=np.float64)
         self._times = list(s.times_s)
         self._poses = [np.array(p, dtype=np.float64) for p in s.poses]
+        self._pose_cov = np.zeros((6, 6)) if s.pose_covariance is None else np.array(s.pose_covariance, dtype=np.float64)
+        self._intervals = tuple(float(v) for v in s.recent_intervals)
 
     # ------------------------------------------------------------------ trajectory
     @property
@@ -430,6 +508,7 @@ class Odometer:
         if gaps.size and gaps.max() > self.options.max_imu_gap_s:
             raise ImuWindowError(f"imu: a {gaps.max():.4f} s gap between samples inside [{t_prev:.6f}, {t:.6f}] s "
                                  f"exceeds max_imu_gap_s {self.options.max_imu_gap_s}")
+        status = imu_status(stream[i0:i1], self.options) | frame_status(t - t_prev, self._intervals, self.options)
 
         depth_m = self._check_depth(frame_a, depth)  # validated before any graph runs
         raw = window[:, 1:7].astype(np.float32)
@@ -438,11 +517,13 @@ class Odometer:
         # each input is prepared in the worker of the graph that reads it (schedule.GraphRunner)
         def rgb_input() -> dict[str, Any]:
             rgb = preprocess_rgb(frame_a, self._h, self._w)
-            return {"rgb_pair": np.concatenate([prev_rgb, rgb], axis=0)[None], _NEW_RGB: rgb}
+            return {"rgb_pair": np.concatenate([prev_rgb, rgb], axis=0)[None], _NEW_RGB: rgb,
+                    _IMG_STATUS: image_status(rgb, self.options)}
 
         def depth_input() -> dict[str, Any]:
             d = self._depth_input(frame_a, depth_m)
-            return {"depth_pair": np.concatenate([prev_depth, d], axis=0)[None], _NEW_DEPTH: d}
+            return {"depth_pair": np.concatenate([prev_depth, d], axis=0)[None], _NEW_DEPTH: d,
+                    _COVERAGE: self._coverage(depth_m, d)}
 
         def age_input() -> dict[str, Any]:
             age = self._age.peek(window)  # committed below, after inference succeeded
@@ -465,6 +546,16 @@ class Odometer:
             raise InferenceError("the model produced NaN/Inf; step rejected, state unchanged")
         delta = se3_exp_rt(pose_vec)
         pose = self._pose @ delta
+        cov = pose_cov = None
+        if self._uncertain:
+            logvar = np.concatenate([np.asarray(env[n], dtype=np.float64).reshape(-1)
+                                     for n in self.manifest.logvar_outputs])
+            if not np.all(np.isfinite(logvar)):
+                raise InferenceError("the model produced a NaN/Inf log-variance; step rejected, state unchanged")
+            cov = step_covariance(logvar, self.manifest.variance_scale)
+            pose_cov = propagate_pose_covariance(self._pose_cov, pose_vec[:3], pose_vec[3:6], cov)
+        coverage = env.get(_COVERAGE)
+        status |= env[_IMG_STATUS] | self._coverage_status(coverage)
 
         # ---- commit (nothing below can fail on input)
         keep = int(np.searchsorted(stream[:, 0], t, side="right")) - 1
@@ -473,11 +564,17 @@ class Odometer:
         self._prev_rgb, self._prev_depth = rgb, depth_in
         self._age.attitude = age.R_end
         self._pose = pose
+        if pose_cov is not None:
+            self._pose_cov = pose_cov
+        self._intervals = (self._intervals + (t - t_prev,))[-_RECENT_INTERVALS:]
         self._last_time_s = t
         self._index += 1
         self._record(t, pose)
         return StepResult(index=self._index, timestamp=t, delta=_ro(delta), pose=_ro(pose),
-                          attitude=_ro(self._age.attitude), rotvec=_ro(pose_vec[:3]), trans=_ro(pose_vec[3:6]))
+                          attitude=_ro(self._age.attitude), rotvec=_ro(pose_vec[:3]), trans=_ro(pose_vec[3:6]),
+                          covariance=None if cov is None else _ro(cov),
+                          pose_covariance=None if pose_cov is None else _ro(pose_cov),
+                          status=StepStatus(status), depth_coverage=coverage)
 
     def _first_step(self, frame: NDArray[np.uint8], block: NDArray[np.float64], t: float, depth: object,
                     R_world_cam0: object) -> StepResult:
@@ -488,21 +585,39 @@ class Odometer:
                 raise ImuWindowError("first frame: no IMU samples to align with gravity; pass R_world_cam0 or IMU")
             R0 = gravity_alignment(block[:, 4:7]) @ self._R_bc
         rgb = preprocess_rgb(frame, self._h, self._w)
-        depth_in = self._depth_input(frame, self._check_depth(frame, depth))
+        depth_m = self._check_depth(frame, depth)
+        depth_in = self._depth_input(frame, depth_m)
         keep = int(np.searchsorted(block[:, 0], t, side="right")) - 1 if block.shape[0] else 0
-        # commit
+        coverage = self._coverage(depth_m, depth_in)
+        status = imu_status(block, self.options) | image_status(rgb, self.options) | self._coverage_status(coverage)
+        # commit (the pose stays the origin reset() chose: identity, or the last pose with keep_pose)
         self._imu_tail = block[max(keep, 0):].copy()
         self._prev_rgb, self._prev_depth = rgb, depth_in
         self._age = AttitudeIntegrator(self._R_bc, R0)
-        self._pose = np.eye(4)
         self._last_time_s = t
         self._frame_shape = frame.shape
         self._initialised = True
         self._index = 0
         self._record(t, self._pose)
-        eye = _ro(np.eye(4))
-        return StepResult(index=0, timestamp=t, delta=eye, pose=eye, attitude=_ro(self._age.attitude),
-                          rotvec=_ro(np.zeros(3)), trans=_ro(np.zeros(3)))
+        zero6 = _ro(np.zeros((6, 6))) if self._uncertain else None
+        return StepResult(index=0, timestamp=t, delta=_ro(np.eye(4)), pose=_ro(self._pose),
+                          attitude=_ro(self._age.attitude), rotvec=_ro(np.zeros(3)), trans=_ro(np.zeros(3)),
+                          covariance=zero6, pose_covariance=_ro(self._pose_cov) if self._uncertain else None,
+                          status=StepStatus(status), depth_coverage=coverage)
+
+    @staticmethod
+    def _coverage(depth_m: NDArray[np.float32] | None, depth_in: NDArray[np.float32] | None) -> float | None:
+        """Valid-depth fraction of the given map, else of the depth source's network input (None: no depth)."""
+        if depth_m is not None:
+            return depth_coverage(depth_m)
+        if depth_in is not None:
+            return float(np.count_nonzero(depth_in > 0) / depth_in.size)
+        return None
+
+    def _coverage_status(self, coverage: float | None) -> StepStatus:
+        if coverage is not None and coverage < self.options.min_depth_coverage:
+            return StepStatus.LOW_DEPTH_COVERAGE
+        return StepStatus.OK
 
     def _record(self, t: float, pose: NDArray[np.float64]) -> None:
         if self.options.keep_trajectory:

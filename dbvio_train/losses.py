@@ -81,6 +81,23 @@ def accumulation_losses(
     return (err_t / (path_m + eps_m)).mean(), (err_r / (angle_rad + eps_rad)).mean()
 
 
+def gaussian_nll(pred: Tensor, logvar: Tensor, gt: Tensor) -> Tensor:
+    """Gaussian negative log-likelihood of ``gt`` under ``N(pred, diag(exp(logvar)))``, up to a constant:
+    ``mean_t sum_i 0.5 (logvar_i + (gt_i - pred_i)^2 exp(-logvar_i))``.
+
+    Trains the uncertainty heads (``ModelConfig.predict_uncertainty``) beside :class:`DBVIOLoss`.
+    ``pred`` is detached: the NLL learns the spread of the errors the paper's loss leaves and
+    never trades pose accuracy for a likelihood (a large variance would otherwise damp the
+    pose gradient of hard steps).  Computed in float32.
+    """
+    _check_pair(pred, gt, "gaussian_nll")
+    if logvar.shape != pred.shape:
+        raise InputError(f"gaussian_nll: logvar shape {tuple(logvar.shape)} differs from pred {tuple(pred.shape)}")
+    lv = logvar.float()
+    err2 = (gt.float() - pred.detach().float()) ** 2
+    return (0.5 * (lv + err2 * torch.exp(-lv))).sum(-1).mean()
+
+
 class DBVIOLoss(nn.Module):
     """``L = L_pose + lambda1 L_acc^t + lambda2 L_acc^r`` (paper: alpha 100, lambda1 0.2, lambda2 16).
 

@@ -12,6 +12,10 @@ One graph per piece, wired by tensor name (the runtime's manifest contract,
     branch_trans   f_v, f_raw, h_trans, c_trans          -> trans, h_trans_out, c_trans_out
     branch_single  f_v, f_age|f_raw, h_single, c_single [, rot_prior] -> pose, h_single_out, c_single_out
 
+With ``ModelConfig.predict_uncertainty`` every branch graph has one more output, last:
+``rotvec_logvar`` / ``trans_logvar`` / ``pose_logvar`` (B, 3 or 6), the predicted per-output
+log-variances (:func:`logvar_outputs`; the manifest's ``uncertainty`` section names them).
+
 ``rot_prior`` (the AGE relative rotation, ``ModelConfig.age_rotation_prior``) is computed by
 the runtime in NumPy (:func:`dbvio_runtime.imu.age_relative_rotation`).
 
@@ -54,6 +58,20 @@ class _VisualFusionGraph(nn.Module):
 
     def forward(self, rgb_features: Tensor, depth_features: Tensor | None = None) -> Tensor:
         return self.vf(rgb_features, depth_features)
+
+
+class _BranchGraph(nn.Module):
+    """A branch with its uncertainty head: ``(out, h', c', logvar)`` (logvar last, so the pose and
+    the state keep their positions)."""
+
+    def __init__(self, branch: nn.Module):
+        super().__init__()
+        self.branch = branch
+        self.rotation_residual = branch.rotation_residual
+
+    def forward(self, f_v: Tensor, f_inertial: Tensor, h: Tensor, c: Tensor,
+                rot_prior: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        return self.branch(f_v, f_inertial, h, c, rot_prior, return_logvar=True)
 
 
 def build_pieces(model: DBVIO, decoder: str | None = None, batch: int = 2, seed: int = 0) -> list[GraphPiece]:
@@ -105,8 +123,11 @@ def build_pieces(model: DBVIO, decoder: str | None = None, batch: int = 2, seed:
             ex += (rnd(batch, 3) * 0.05,)
             names.append("rot_prior")
             axes.append(0)
+        outs = [out, f"h_{tag}_out", f"c_{tag}_out"]
+        if cfg.predict_uncertainty:
+            mod, outs = _BranchGraph(mod), outs + [f"{out}_logvar"]
         pieces.append(GraphPiece(
-            name, mod, names, [out, f"h_{tag}_out", f"c_{tag}_out"], ex,
+            name, mod, names, outs, ex,
             axes, [(f"h_{tag}", f"h_{tag}_out"), (f"c_{tag}", f"c_{tag}_out")],
         ))
     return pieces
@@ -116,3 +137,8 @@ def pose_outputs(pieces: list[GraphPiece]) -> list[str]:
     """The tensors that make up ``[rotvec, trans]``, in order."""
     names = [p.output_names[0] for p in pieces if p.name.startswith("branch_")]
     return names
+
+
+def logvar_outputs(pieces: list[GraphPiece]) -> list[str]:
+    """The tensors that make up the log-variances of ``[rotvec, trans]`` in order (empty: no uncertainty heads)."""
+    return [p.output_names[3] for p in pieces if p.name.startswith("branch_") and len(p.output_names) > 3]

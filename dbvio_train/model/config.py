@@ -16,7 +16,7 @@ from dbvio_runtime.errors import InputError
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Network hyper-parameters; the defaults are :meth:`small`.
+    """Network hyper-parameters; the defaults are :meth:`small` without its uncertainty heads.
 
     Attributes:
         height, width: network input size in pixels (frames are resized to it).
@@ -33,6 +33,12 @@ class ModelConfig:
         cmf_dim, cmf_heads: token width and attention heads of the cross-modal fusion.
         hidden_size, lstm_layers: each branch's LSTM.
         dropout: dropout probability (active in training mode only).
+        predict_uncertainty: each branch head also predicts a per-step diagonal log-variance of
+            its outputs (``Branch.logvar_head``), trained by the Gaussian NLL beside the paper's
+            loss (:func:`dbvio_train.losses.gaussian_nll`) -- dbvio's addition for downstream
+            estimators that need a covariance with every pose.  The variance head reads a
+            detached copy of the LSTM output, so the pose path trains exactly as without it.
+            Off by default and in ``paper()`` (the paper's network), on in ``small()``.
     """
 
     height: int = 64
@@ -50,6 +56,7 @@ class ModelConfig:
     hidden_size: int = 128
     lstm_layers: int = 2
     dropout: float = 0.2
+    predict_uncertainty: bool = False
 
     def __post_init__(self) -> None:
         for name in ("height", "width", "imu_samples", "visual_dim", "imu_dim", "cmf_dim", "cmf_heads",
@@ -57,7 +64,7 @@ class ModelConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise InputError(f"ModelConfig.{name} must be a positive int, got {v!r}")
-        for name in ("use_db", "use_dgf", "use_age", "age_rotation_prior"):
+        for name in ("use_db", "use_dgf", "use_age", "age_rotation_prior", "predict_uncertainty"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"ModelConfig.{name} must be a bool, got {getattr(self, name)!r}")
         if self.height < 8 or self.width < 8:
@@ -85,8 +92,8 @@ class ModelConfig:
 
     @classmethod
     def small(cls) -> "ModelConfig":
-        """CPU config (64x128, quarter channels, hidden 128): trains in minutes on 2 cores."""
-        return cls()
+        """CPU config (64x128, quarter channels, hidden 128, uncertainty heads): trains in minutes on 2 cores."""
+        return cls(predict_uncertainty=True)
 
     @property
     def num_imu_samples(self) -> int:

@@ -67,7 +67,8 @@ class DBVIO(nn.Module):
 
         def branch(out_dim: int, residual: bool = False) -> Branch:
             return Branch(out_dim, cfg.visual_dim, cfg.imu_dim, cfg.cmf_dim, cfg.cmf_heads, cfg.hidden_size,
-                          cfg.lstm_layers, cfg.dropout, rotation_residual=residual)
+                          cfg.lstm_layers, cfg.dropout, rotation_residual=residual,
+                          uncertainty=cfg.predict_uncertainty)
 
         prior = cfg.use_age and cfg.age_rotation_prior
         self.branch_rot = branch(3, prior) if cfg.use_db else None
@@ -168,9 +169,16 @@ class DBVIO(nn.Module):
         phi: Tensor | None,
         state: State,
         decoder: str | None = None,
-    ) -> tuple[Tensor, State]:
-        """One frame pair -> ``(pose6 (B,6) [rotvec rad, trans m], new_state)``."""
+        return_logvar: bool = False,
+    ) -> tuple[Tensor, ...]:
+        """One frame pair -> ``(pose6 (B,6) [rotvec rad, trans m], new_state)``.
+
+        ``return_logvar`` (needs ``cfg.predict_uncertainty``): ``(pose6, logvar6 (B,6), new_state)``,
+        the predicted log-variances of the six outputs (rad^2, m^2), in the same order.
+        """
         d = self._decoder(decoder)
+        if return_logvar and not self.cfg.predict_uncertainty:
+            raise InputError("return_logvar needs ModelConfig.predict_uncertainty=True")
         n = 4 if d == "dual" else 2
         if not isinstance(state, (tuple, list)) or len(state) != n:
             raise StateError(f"decoder {d!r} needs a state of {n} tensors, got {type(state).__name__} "
@@ -179,14 +187,15 @@ class DBVIO(nn.Module):
         if d == "single":
             f_i = self.encode_age(imu, phi) if self.single_inertial == "age" else self.inertial_raw(imu)
             prior = self.rotation_prior(phi) if self.branch_single.rotation_residual else None
-            pose, h, c = self.branch_single(f_v, f_i, *state, prior)
-            return pose, (h, c)
+            pose, h, c, *lv = self.branch_single(f_v, f_i, *state, prior, return_logvar=return_logvar)
+            return (pose, lv[0], (h, c)) if return_logvar else (pose, (h, c))
         f_i_rot, f_i_trans = self.encode_inertial(imu, phi)
         h_r, c_r, h_t, c_t = state
         prior = self.rotation_prior(phi) if self.branch_rot.rotation_residual else None
-        rot, h_r, c_r = self.branch_rot(f_v, f_i_rot, h_r, c_r, prior)
-        trans, h_t, c_t = self.branch_trans(f_v, f_i_trans, h_t, c_t)
-        return torch.cat([rot, trans], -1), (h_r, c_r, h_t, c_t)
+        rot, h_r, c_r, *lv_r = self.branch_rot(f_v, f_i_rot, h_r, c_r, prior, return_logvar=return_logvar)
+        trans, h_t, c_t, *lv_t = self.branch_trans(f_v, f_i_trans, h_t, c_t, return_logvar=return_logvar)
+        pose, new_state = torch.cat([rot, trans], -1), (h_r, c_r, h_t, c_t)
+        return (pose, torch.cat(lv_r + lv_t, -1), new_state) if return_logvar else (pose, new_state)
 
     # ------------------------------------------------------------------ sequence
     def forward(
@@ -197,9 +206,11 @@ class DBVIO(nn.Module):
         phi: Tensor | None,
         state: State | None = None,
         decoder: str | None = None,
-    ) -> tuple[Tensor, State]:
+        return_logvar: bool = False,
+    ) -> tuple[Tensor, ...]:
         """Window forward: ``rgb (B,L,3,H,W)``, ``depth (B,L,1,H,W)``, ``imu (B,L-1,k+1,6)``,
-        ``phi (B,L-1,k+1,3)`` -> ``(poses (B,L-1,6), state)``; the loop of :meth:`step`."""
+        ``phi (B,L-1,k+1,3)`` -> ``(poses (B,L-1,6), state)``; the loop of :meth:`step`.
+        ``return_logvar``: ``(poses, logvars (B,L-1,6), state)`` (see :meth:`step`)."""
         d = self._decoder(decoder)
         if rgb.ndim != 5 or rgb.shape[2] != 3 or rgb.shape[1] < 2:
             raise InputError(f"rgb: expected (B, L >= 2, 3, H, W), got {tuple(rgb.shape)}")
@@ -217,12 +228,16 @@ class DBVIO(nn.Module):
                                  f"got {tuple(depth.shape)}")
         if state is None:
             state = self.initial_state(b, d)
-        poses = []
+        poses, logvars = [], []
         for i in range(seq - 1):
             rgb_pair = torch.cat([rgb[:, i], rgb[:, i + 1]], 1)
             depth_pair = torch.cat([depth[:, i], depth[:, i + 1]], 1) if self.cfg.use_dgf else None
-            pose, state = self.step(rgb_pair, depth_pair, imu[:, i], None if phi is None else phi[:, i], state, d)
+            pose, *lv, state = self.step(rgb_pair, depth_pair, imu[:, i], None if phi is None else phi[:, i], state,
+                                         d, return_logvar=return_logvar)
             poses.append(pose)
+            logvars += lv
+        if return_logvar:
+            return torch.stack(poses, 1), torch.stack(logvars, 1), state
         return torch.stack(poses, 1), state
 
     # ------------------------------------------------------------------ staged training
@@ -240,6 +255,12 @@ class DBVIO(nn.Module):
         else:
             mods = [self.inertial_age if self.single_inertial == "age" else None, self.branch_single]
         return [m for m in mods if m is not None]
+
+    def variance_parameters(self) -> Iterator[nn.Parameter]:
+        """The uncertainty heads' parameters (trained by the NLL only; clipped apart from the rest)."""
+        for b in (self.branch_rot, self.branch_trans, self.branch_single):
+            if b is not None and b.logvar_head is not None:
+                yield from b.logvar_head.parameters()
 
     def frontend_parameters(self) -> Iterator[nn.Parameter]:
         for m in self.frontend_modules():

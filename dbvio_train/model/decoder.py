@@ -14,6 +14,11 @@ from dbvio_runtime.errors import InputError
 
 from .cmf import CrossModalFusion
 
+#: bounds of a predicted log-variance (``Branch.logvar_head``): a smooth squash into
+#: [LOGVAR_MIN, LOGVAR_MAX] keeps exp() finite in fp32 and the NLL from diverging on a step
+#: whose error happens to be ~0 (sigma 3.7e-6 .. 12 in the output's unit, rad or m)
+LOGVAR_MIN, LOGVAR_MAX = -25.0, 5.0
+
 
 class LSTMStepCell(nn.Module):
     """``forward(x (B, in), h, c) -> (y (B, hidden), h', c')`` with ``h, c (layers, B, hidden)``.
@@ -66,10 +71,16 @@ class Branch(nn.Module):
     translation (m, in the previous camera frame), the single branch both as ``[rotvec,
     trans]``.  With ``rot_prior (B, 3)`` the head's first three outputs are a correction
     added to it (``ModelConfig.age_rotation_prior``).
+
+    With ``uncertainty`` a second small head predicts the log-variance of each output
+    (``ModelConfig.predict_uncertainty``); ``forward(..., return_logvar=True)`` then returns
+    ``(out, h', c', logvar (B, out_dim))``.  It reads the LSTM output detached: the NLL that
+    trains it never moves the pose path.
     """
 
     def __init__(self, out_dim: int, visual_dim: int, imu_dim: int, cmf_dim: int, cmf_heads: int,
-                 hidden_size: int, lstm_layers: int, dropout: float = 0.0, rotation_residual: bool = False):
+                 hidden_size: int, lstm_layers: int, dropout: float = 0.0, rotation_residual: bool = False,
+                 uncertainty: bool = False):
         super().__init__()
         self.out_dim = out_dim
         self.rotation_residual = rotation_residual
@@ -84,13 +95,24 @@ class Branch(nn.Module):
             with torch.no_grad():
                 self.head[-1].weight[:3].zero_()
                 self.head[-1].bias[:3].zero_()
+        self.logvar_head: nn.Module | None = None
+        if uncertainty:  # on a forked RNG: every other weight of the model starts as it would without it
+            with torch.random.fork_rng(devices=[]):
+                self.logvar_head = nn.Sequential(
+                    nn.Linear(hidden_size, head_dim), nn.LeakyReLU(0.1), nn.Linear(head_dim, out_dim))
 
     def forward(self, f_v: Tensor, f_inertial: Tensor, h: Tensor, c: Tensor,
-                rot_prior: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+                rot_prior: Tensor | None = None, return_logvar: bool = False) -> tuple[Tensor, ...]:
         y, h2, c2 = self.cell(self.cmf(f_v, f_inertial), h, c)
         out = self.head(y)
         if self.rotation_residual:
             if rot_prior is None:
                 raise InputError("this branch corrects the AGE rotation prior: pass rot_prior (B, 3)")
             out = out + rot_prior if self.out_dim == 3 else torch.cat([out[:, :3] + rot_prior, out[:, 3:]], -1)
-        return out, h2, c2
+        if not return_logvar:
+            return out, h2, c2
+        if self.logvar_head is None:
+            raise InputError("this branch has no uncertainty head (ModelConfig.predict_uncertainty=False)")
+        z = self.logvar_head(y.detach())
+        logvar = LOGVAR_MIN + (LOGVAR_MAX - LOGVAR_MIN) * torch.sigmoid(z.float())
+        return out, h2, c2, logvar  # float32 also under bf16 autocast (the NLL divides by exp(logvar))

@@ -1,0 +1,95 @@
+"""Input health of a step: :class:`StepStatus` flags computed from the inputs in NumPy.
+
+Why: learned odometry fails silently on inputs unlike its training data (a black frame, a
+saturated IMU, a dropped frame); a downstream EKF or safety monitor needs to be told.  The
+checks are cheap by construction (a few vectorised passes over a sub-sampled image, the
+IMU rows of the window) -- ``benchmarks/status_cost.py`` measures them against the step.
+Thresholds live in :class:`dbvio_runtime.odometer.OdometerOptions` (documented there).
+
+What to do with a flag (the README says the same):
+
+* ``FRAME_DROPPED`` / ``IMU_GAP_BRIDGED``: the step is valid but covers a longer / worse-sampled
+  interval than training did; expect a larger error, keep going.
+* ``IMU_SATURATED``: the inertial input is clipped, the step's motion is under-estimated;
+  trust it less (inflate the covariance) and ``reset(keep_pose=True)`` if it persists.
+* ``UNDEREXPOSED`` / ``OVEREXPOSED`` / ``TEXTURELESS`` / ``LOW_DEPTH_COVERAGE``: the visual input
+  carries little information; the pose rests on the IMU.  After several such steps in a row,
+  or after a step was refused (``DbvioRuntimeError``), call ``reset(keep_pose=True)``: the
+  recurrent state is cleared and the stream restarts from the last pose, no jump to the origin.
+"""
+
+from __future__ import annotations
+
+import enum
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from .odometer import OdometerOptions
+
+__all__ = ["StepStatus", "depth_coverage", "frame_status", "image_status", "imu_status"]
+
+#: at most about this many pixels are looked at per image check (a strided sub-sample)
+_MAX_SAMPLES = 4096
+
+
+class StepStatus(enum.IntFlag):
+    """Flags of one step (``StepResult.status``); ``OK`` (0) when none is raised."""
+
+    OK = 0
+    IMU_GAP_BRIDGED = enum.auto()  #: an IMU gap longer than ``imu_gap_factor`` x the window's median interval
+    IMU_SATURATED = enum.auto()  #: a gyro / accelerometer axis at or beyond the saturation threshold
+    FRAME_DROPPED = enum.auto()  #: the frame interval exceeds ``frame_drop_factor`` x the recent median
+    LOW_DEPTH_COVERAGE = enum.auto()  #: fewer valid depth pixels than ``min_depth_coverage``
+    UNDEREXPOSED = enum.auto()  #: too many near-black pixels
+    OVEREXPOSED = enum.auto()  #: too many near-white pixels
+    TEXTURELESS = enum.auto()  #: mean absolute image gradient below ``min_texture``
+
+
+def _stride(h: int, w: int) -> int:
+    return max(1, int(np.sqrt(h * w / _MAX_SAMPLES)))
+
+
+def image_status(rgb: NDArray[np.float32], opts: "OdometerOptions") -> StepStatus:
+    """Exposure and texture of a pre-processed frame ``(3, h, w) = x/255 - 0.5`` (the network's view)."""
+    s = _stride(rgb.shape[1], rgb.shape[2])
+    y = rgb[:, ::s, ::s].mean(0)  # grey, in [-0.5, 0.5]
+    st = StepStatus.OK
+    if np.count_nonzero(y <= opts.dark_level / 255.0 - 0.5) > opts.max_dark_fraction * y.size:
+        st |= StepStatus.UNDEREXPOSED
+    if np.count_nonzero(y >= opts.bright_level / 255.0 - 0.5) > opts.max_bright_fraction * y.size:
+        st |= StepStatus.OVEREXPOSED
+    grad = (np.abs(np.diff(y, axis=0)).mean() + np.abs(np.diff(y, axis=1)).mean()) * 0.5 * 255.0 / s
+    if grad < opts.min_texture:
+        st |= StepStatus.TEXTURELESS
+    return st
+
+
+def depth_coverage(depth_m: NDArray[np.floating]) -> float:
+    """Fraction of valid (finite, > 0) pixels of a metric depth map, on a strided sub-sample."""
+    s = _stride(depth_m.shape[0], depth_m.shape[1])
+    d = depth_m[::s, ::s]
+    return float(np.count_nonzero(np.isfinite(d) & (d > 0)) / d.size)
+
+
+def imu_status(rows: NDArray[np.float64], opts: "OdometerOptions") -> StepStatus:
+    """Saturation and bridged gaps of the IMU rows ``(n, 7)`` that cover the frame interval."""
+    st = StepStatus.OK
+    if rows.shape[0] == 0:
+        return st
+    if np.abs(rows[:, 1:4]).max() >= opts.gyro_saturation_rad_s or np.abs(rows[:, 4:7]).max() >= opts.acc_saturation_m_s2:
+        st |= StepStatus.IMU_SATURATED
+    if rows.shape[0] > 2:
+        dt = np.diff(rows[:, 0])
+        if dt.max() > opts.imu_gap_factor * np.median(dt):
+            st |= StepStatus.IMU_GAP_BRIDGED
+    return st
+
+
+def frame_status(interval_s: float, recent_intervals: tuple[float, ...], opts: "OdometerOptions") -> StepStatus:
+    """``FRAME_DROPPED`` when ``interval_s`` exceeds ``frame_drop_factor`` x the median of the recent ones."""
+    if recent_intervals and interval_s > opts.frame_drop_factor * float(np.median(recent_intervals)):
+        return StepStatus.FRAME_DROPPED
+    return StepStatus.OK
