@@ -20,6 +20,7 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 
@@ -51,8 +52,11 @@ def _progress(total: int, disable: bool):
 
 def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None = None, quiet: bool = False,
                  depth_model: str | Path | None = None, depth_preset: str = "depth_anything_v2",
-                 gravity_window_s: float = GRAVITY_ALIGN_WINDOW_S):
-    """Run the model over the sequence; returns the odometer (its ``trajectory`` holds the result)."""
+                 gravity_window_s: float = GRAVITY_ALIGN_WINDOW_S, on_step: Callable[..., None] | None = None):
+    """Run the model over the sequence; returns the odometer (its ``trajectory`` holds the result).
+
+    ``on_step(odo, result, frame, depth_m)`` is called after every accepted frame (the step log, the viewer).
+    """
     from .euroc_reader import EurocSequence
     from .imu import initial_camera_attitude
     from .odometer import Odometer
@@ -84,10 +88,13 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
                 R0 = initial_camera_attitude(seq.imu, t_s, odo.manifest.R_bc, gravity_window_s)
             except DbvioRuntimeError as e:
                 raise DbvioRuntimeError(f"{seq_dir}: cannot align the first frame with gravity: {e}") from e
+        frame = seq.load_rgb(i)
+        depth_m = seq.load_depth(i) if use_depth else None
         try:
-            odo.step(seq.load_rgb(i), block, timestamp=t_s, depth=seq.load_depth(i) if use_depth else None,
-                     R_world_cam0=R0)
+            result = odo.step(frame, block, timestamp=t_s, depth=depth_m, R_world_cam0=R0)
             pending = np.empty((0, 7))
+            if on_step is not None:
+                on_step(odo, result, frame, depth_m)
         except DbvioRuntimeError as e:
             skipped += 1
             pending = block
@@ -97,6 +104,34 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
     if skipped and not quiet:
         print(f"{skipped} frame(s) skipped", file=sys.stderr)
     return odo
+
+
+def _step_hooks(args: argparse.Namespace) -> tuple[list[Callable[..., None]], list[Callable[[], None]]]:
+    """The per-step consumers the options ask for (step log, rerun) and how to close them."""
+    hooks: list[Callable[..., None]] = []
+    closers: list[Callable[[], None]] = []
+    if args.steps_out:
+        from .steplog import StepLog
+
+        log = StepLog(args.steps_out)
+        hooks.append(lambda odo, r, frame, depth: log(r))
+        closers.append(log.close)
+    if args.rerun or args.rerun_save:
+        from .viz import RerunLogger, read_euroc_ground_truth
+
+        viz = RerunLogger(save=args.rerun_save, live=args.rerun, url=args.rerun_url,
+                          recording_name=Path(args.sequence_dir).name)
+        gt = read_euroc_ground_truth(args.sequence_dir)
+
+        def to_viewer(odo: Any, r: Any, frame: Any, depth: Any) -> None:
+            if r.index == 0 and gt is not None and len(odo.trajectory[0]) <= 1:
+                T_bc = getattr(odo, "T_body_cam", odo.manifest.T_body_cam)  # the sequence's rig where known
+                viz.log_ground_truth(gt[0], gt[1], T_bc, r.timestamp)
+            viz.log_step(r, frame, depth)
+
+        hooks.append(to_viewer)
+        closers.append(viz.close)
+    return hooks, closers
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -111,12 +146,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--depth-preset", default="depth_anything_v2", help="depth_anything_v2 or metric3d")
     ap.add_argument("--gravity-window-s", type=float, default=GRAVITY_ALIGN_WINDOW_S,
                     help="IMU seconds after the first frame averaged for the initial gravity alignment")
+    ap.add_argument("--steps-out", default=None, metavar="FILE.csv", help="also write one row per frame: outputs, "
+                    "predicted variances, pose covariance diagonal, status flags, depth coverage (dbvio_runtime.steplog)")
+    ap.add_argument("--rerun", action="store_true", help="stream the run to a rerun viewer (extra [viz]): frames, depth, "
+                    "trajectory, ground truth, covariance, status; spawns one if a display exists, else uses --rerun-url")
+    ap.add_argument("--rerun-save", default=None, metavar="FILE.rrd", help="write the rerun recording to a file "
+                    "(no display needed; open it later with `rerun FILE.rrd`)")
+    ap.add_argument("--rerun-url", default=None, help="gRPC address of a running viewer for --rerun "
+                    "(default: rerun's, rerun+http://127.0.0.1:9876/proxy)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     try:
+        hooks, closers = _step_hooks(args)
+    except DbvioRuntimeError as e:
+        print(f"dbvio-run: error: {e}", file=sys.stderr)
+        return 2
+    try:
         odo = run_sequence(args.model_dir, args.sequence_dir, args.threads, args.quiet, args.depth_model,
-                           args.depth_preset, args.gravity_window_s)
+                           args.depth_preset, args.gravity_window_s,
+                           on_step=(lambda *a: [h(*a) for h in hooks]) if hooks else None)
         odo.write_trajectory(args.out, args.format)
         if args.format == "kitti":
             from .trajectory_io import write_times
@@ -125,6 +174,9 @@ def main(argv: list[str] | None = None) -> int:
     except DbvioRuntimeError as e:
         print(f"dbvio-run: error: {e}", file=sys.stderr)
         return 2
+    finally:
+        for close in closers:
+            close()
     n = len(odo.trajectory[0])
     if not args.quiet:
         print(f"wrote {n} poses to {args.out} ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
