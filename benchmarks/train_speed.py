@@ -40,7 +40,7 @@ def measure_training(threads: int = 2, seconds: float = 6.0, seq_len: int = 6, b
 
     t0 = time.perf_counter()
     ds = VioWindowDataset([seq], seq_len=seq_len, stride=1, k=cfg.imu_samples - 1, height=cfg.height,
-                          width=cfg.width, use_depth=cfg.use_dgf)
+                          width=cfg.width, use_depth=cfg.use_dgf, depth_norm=cfg.depth_normalisation)
     build_s = time.perf_counter() - t0
     loader = DataLoader(ds, batch_size=batch, shuffle=True, num_workers=0, drop_last=True)
     t0 = time.perf_counter()

@@ -160,7 +160,8 @@ class CameraModel:
 
 # ---------------------------------------------------------------------- remap into the virtual camera
 class CameraRemap:
-    """One precomputed map from a real camera into the model's virtual (pinhole) camera.
+    """One precomputed map from a real camera into the model's virtual camera (pinhole, or the
+    training camera's own distortion when it had one).
 
     The output has the virtual camera's field of view at ``oversample`` times its resolution
     (default: about the real camera's own pixel density, at most 4x), so the odometer's
@@ -172,14 +173,16 @@ class CameraRemap:
     def __init__(self, source: CameraModel, target: CameraModel, oversample: int | None = None):
         import cv2
 
-        if target.distortion != "none":
-            raise InputError("the virtual camera must be undistorted (pinhole)")
         if oversample is None:
             oversample = int(np.clip(np.round(min(source.fx / target.fx, source.fy / target.fy)), 1, 4))
         if isinstance(oversample, bool) or not isinstance(oversample, int) or not 1 <= oversample <= 16:
             raise InputError(f"oversample must be an int in [1, 16], got {oversample!r}")
         self.source, self.target, self.oversample = source, target, oversample
         self.output = target.scaled(target.height * oversample, target.width * oversample)
+        #: the real camera already is the (oversampled) virtual one: frames pass unchanged
+        self.identity = (source.distortion == self.output.distortion and source.size_hw == self.output.size_hw
+                         and np.allclose(source.K, self.output.K, rtol=0, atol=1e-6)
+                         and np.allclose(source.coeffs, self.output.coeffs))
         xy = self.output.unproject_normalised(self.output.pixel_grid())
         uv = source.project_normalised(xy).astype(np.float32).reshape(self.output.height, self.output.width, 2)
         mx, my = np.ascontiguousarray(uv[..., 0]), np.ascontiguousarray(uv[..., 1])
@@ -195,6 +198,8 @@ class CameraRemap:
         import cv2
 
         self.source.check_image(image, "frame")
+        if self.identity:
+            return image
         return cv2.remap(image, self._map_linear[0], self._map_linear[1], cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
@@ -209,6 +214,8 @@ class CameraRemap:
         d = np.asarray(depth_m, dtype=np.float32)
         self.source.check_image(d, "depth")
         d = np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
+        if self.identity:
+            return d
         return cv2.remap(d, self._map_nearest[0], self._map_nearest[1], cv2.INTER_NEAREST,
                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 

@@ -1,12 +1,19 @@
-"""``dbvio-run MODEL_DIR SEQUENCE_DIR --out traj.txt [--format tum|kitti]`` (torch-free).
+"""``dbvio-run MODEL_DIR SEQUENCE_DIR --out traj.txt [--format tum|kitti] [--depth given|stereo|onnx:PATH[:PRESET]]
+[--camchain camchain-imucam.yaml] [--focal-px F]`` (torch-free).
 
 Runs an exported model folder over a EuRoC-layout sequence (:mod:`dbvio_runtime.euroc_reader`)
 frame by frame through :class:`~dbvio_runtime.odometer.Odometer` and writes the trajectory
 (TUM: ``t x y z qx qy qz qw``; KITTI: 12 numbers a row plus ``OUT.times.txt``).
 
+The sequence's own rig (``sensor.yaml`` files or ``--camchain``; :mod:`dbvio_runtime.sequence_rig`):
+its camera is remapped into the model's virtual camera, its ``T_body_cam`` drives AGE and the
+gravity alignment, Kalibr's time shift moves the frames into the IMU clock, and a camera faster
+than the training rate runs every n-th frame.  Depth for DGF models: ``--depth`` (see
+:func:`run_sequence`); stereo depth comes from :class:`~dbvio_runtime.stereo.StereoDepthSource`.
+
 Initial attitude (AGE): as the training side's ``Sequence.initial_attitude`` for a stream
 without gravity-aligned ground truth -- gravity alignment of the IMU samples in
-``[t0 - 1 ms, t0 + --gravity-window-s]`` composed with the manifest's ``R_bc`` (a whole
+``[t0 - 1 ms, t0 + --gravity-window-s]`` composed with the rig's ``R_bc`` (a whole
 sequence is at hand here, unlike in live streaming, where the odometer uses the first block).
 
 Policy for a frame the odometer rejects (IMU gap, time jump): it is skipped with a warning
@@ -50,46 +57,134 @@ def _progress(total: int, disable: bool):
         return _Counter()
 
 
+#: what --depth accepts (besides onnx:PATH[:PRESET])
+DEPTH_MODES = ("given", "stereo")
+
+
+def parse_depth_mode(spec: str) -> tuple[str, str | None, str | None]:
+    """``--depth`` -> ``(mode, onnx path, onnx preset)``: ``given``, ``stereo`` or ``onnx:PATH[:PRESET]``."""
+    from .depth import PRESETS
+
+    if spec in DEPTH_MODES:
+        return spec, None, None
+    if spec.startswith("onnx:") and len(spec) > 5:
+        path, preset = spec[5:], "depth_anything_v2"
+        head, sep, tail = path.rpartition(":")
+        if sep and tail in PRESETS:
+            path, preset = head, tail
+        return "onnx", path, preset
+    raise DbvioRuntimeError(f"--depth {spec!r}: expected given, stereo or onnx:PATH[:PRESET] "
+                            f"(presets: {', '.join(sorted(PRESETS))})")
+
+
+def _choose_depth(spec: str | None, seq, rig, seq_dir) -> tuple[str, str | None, str | None]:
+    """The depth source for a DGF model: as asked, else given > stereo > a clear error."""
+    if spec is None:
+        if seq.depth_files is not None:
+            return "given", None, None
+        if seq.right_files is not None:
+            spec = "stereo"
+        else:
+            raise DbvioRuntimeError(f"{seq_dir}: the model needs depth (DGF) and the sequence has neither mav0/depth0 "
+                                    "nor a second camera mav0/cam1: pass --depth onnx:PATH[:PRESET] (a monocular "
+                                    "depth network), or add depth0 (--depth given) or cam1 (--depth stereo)")
+    mode, path, preset = parse_depth_mode(spec)
+    if mode == "given" and seq.depth_files is None:
+        raise DbvioRuntimeError(f"{seq_dir}: --depth given, but the sequence has no mav0/depth0")
+    if mode == "stereo":
+        if seq.right_files is None:
+            raise DbvioRuntimeError(f"{seq_dir}: --depth stereo, but the sequence has no second camera mav0/cam1")
+        if rig.camera is None or rig.right is None or rig.T_right_left is None:
+            raise DbvioRuntimeError(f"{seq_dir}: --depth stereo needs both cameras' calibration: mav0/cam0 and "
+                                    "mav0/cam1 sensor.yaml, or --camchain with cam0 and cam1")
+    return mode, path, preset
+
+
 def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None = None, quiet: bool = False,
                  depth_model: str | Path | None = None, depth_preset: str = "depth_anything_v2",
-                 gravity_window_s: float = GRAVITY_ALIGN_WINDOW_S, on_step: Callable[..., None] | None = None):
+                 gravity_window_s: float = GRAVITY_ALIGN_WINDOW_S, depth: str | None = None,
+                 camchain: str | Path | None = None, focal_px: float | None = None, remap: bool = True,
+                 match_rate: bool = True, on_step: Callable[..., None] | None = None):
     """Run the model over the sequence; returns the odometer (its ``trajectory`` holds the result).
 
-    ``on_step(odo, result, frame, depth_m)`` is called after every accepted frame (the step log, the viewer).
+    The sequence's own rig (:mod:`dbvio_runtime.sequence_rig`: ``sensor.yaml`` files, or the
+    Kalibr ``camchain``) gives the camera (remapped into the model's virtual camera unless
+    ``remap=False``), ``T_body_cam`` for AGE and gravity alignment (the training rig's only
+    when the sequence has no calibration) and the clock offset.  ``depth``: ``given``,
+    ``stereo`` or ``onnx:PATH[:PRESET]`` (None: given, else stereo, else an error);
+    ``depth_model`` / ``depth_preset`` are the older spelling of ``onnx:``.  ``match_rate``:
+    run every n-th frame of a camera n times faster than the training rate (the IMU of the
+    frames in between is carried on), or refuse a rate that cannot be matched.  ``on_step(odo,
+    result, frame, depth_m)`` is called after every accepted frame (the step log, the viewer).
     """
     from .euroc_reader import EurocSequence
     from .imu import initial_camera_attitude
+    from .manifest import Manifest
     from .odometer import Odometer
+    from .sequence_rig import decimation_factor, euroc_rig, kalibr_rig
 
-    depth_source = None
-    if depth_model is not None:
-        from .depth import OnnxDepthSource
+    def note(msg: str) -> None:
+        if not quiet:
+            print(f"dbvio-run: {msg}", file=sys.stderr)
 
-        depth_source = OnnxDepthSource(depth_model, depth_preset, threads=threads)
-    odo = Odometer.from_dir(model_dir, threads=threads, depth_source=depth_source)
+    manifest = Manifest.load(model_dir, verify=False)
     seq = EurocSequence.open(seq_dir)
-    use_depth = odo.manifest.depth_required and depth_source is None
-    if use_depth and seq.depth_files is None:
-        raise DbvioRuntimeError(f"{seq_dir}: the model needs depth (DGF) but the sequence has no mav0/depth0 "
-                                "(pass --depth-model)")
+    rig = kalibr_rig(camchain) if camchain is not None else euroc_rig(seq_dir)
+    if depth_model is not None and depth is None:
+        depth = f"onnx:{depth_model}:{depth_preset}"
+    mode = "none"
+    depth_source = stereo = None
+    if manifest.depth_required:
+        mode, onnx_path, preset = _choose_depth(depth, seq, rig, seq_dir)
+        if mode == "onnx":
+            from .depth import OnnxDepthSource, get_preset
+
+            p = get_preset(preset, **({"focal_px": float(focal_px)} if focal_px is not None else {}))
+            depth_source = OnnxDepthSource(onnx_path, p, threads=threads)
+        elif mode == "stereo":
+            from .stereo import StereoDepthSource
+
+            stereo = StereoDepthSource(rig.camera, rig.right, rig.T_right_left)
+    camera = None
+    if rig.camera is not None and remap:
+        if manifest.camera is None:
+            note("the model folder records no virtual camera: frames are resized to the input size, not remapped")
+        else:
+            camera = rig.camera
+    if rig.T_body_cam is None:
+        note("the sequence gives no camera-IMU extrinsics (sensor.yaml T_BS / --camchain): using the training "
+             "rig's T_body_cam from the manifest")
+    odo = Odometer.from_dir(model_dir, threads=threads, depth_source=depth_source, camera=camera,
+                            T_body_cam=rig.T_body_cam, time_offset_s=rig.time_offset_s)
+    every = decimation_factor(seq.frame_times_ns * 1e-9, manifest.frame_interval_s) if match_rate else 1
+    if every > 1:
+        note(f"the camera runs {every}x the model's training rate: every {every}th frame is used")
     bar = _progress(len(seq), quiet)
     pending = np.empty((0, 7))
     t_imu0 = float(seq.imu[0, 0])
-    skipped = 0
-    for i, t_s, block in seq.imu_blocks():
+    skipped = used = 0
+    for i, t_s, block in seq.imu_blocks(rig.time_offset_s):
         bar.update(1)
         block = np.concatenate([pending, block]) if pending.size else block
-        if t_s < t_imu0:
+        if t_s + rig.time_offset_s < t_imu0 - 1e-6:  # (1 us: the offset's float rounding)
             pending = block
+            continue
+        used += 1
+        if (used - 1) % every:
+            pending = block  # decimated: its IMU goes on with the next frame used
             continue
         R0 = None
         if not odo.initialised:
             try:
-                R0 = initial_camera_attitude(seq.imu, t_s, odo.manifest.R_bc, gravity_window_s)
+                R0 = initial_camera_attitude(seq.imu, t_s + rig.time_offset_s, odo.R_bc, gravity_window_s)
             except DbvioRuntimeError as e:
                 raise DbvioRuntimeError(f"{seq_dir}: cannot align the first frame with gravity: {e}") from e
         frame = seq.load_rgb(i)
-        depth_m = seq.load_depth(i) if use_depth else None
+        depth_m = None
+        if mode == "given":
+            depth_m = seq.load_depth(i)
+        elif mode == "stereo":
+            depth_m = stereo(frame, seq.load_right(i))
         try:
             result = odo.step(frame, block, timestamp=t_s, depth=depth_m, R_world_cam0=R0)
             pending = np.empty((0, 7))
@@ -142,8 +237,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, help="trajectory file to write")
     ap.add_argument("--format", choices=("tum", "kitti"), default="tum")
     ap.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads per graph")
-    ap.add_argument("--depth-model", default=None, help="monocular depth ONNX model (when the sequence has no depth)")
-    ap.add_argument("--depth-preset", default="depth_anything_v2", help="depth_anything_v2 or metric3d")
+    ap.add_argument("--depth", default=None, metavar="given|stereo|onnx:PATH[:PRESET]",
+                    help="depth for DGF models: the sequence's depth0, stereo from cam0/cam1, or a monocular depth "
+                         "ONNX network (presets depth_anything_v2, metric3d); default: given if the sequence has "
+                         "depth0, else stereo if it has cam1")
+    ap.add_argument("--camchain", default=None, help="Kalibr camchain-imucam.yaml (camera model, T_cam_imu, "
+                    "timeshift_cam_imu; cam1 for stereo): overrides the sequence's sensor.yaml files")
+    ap.add_argument("--focal-px", type=float, default=None, help="the camera's focal length in pixels, for metric "
+                    "depth presets (metric3d rescales its canonical-focal output by it)")
+    ap.add_argument("--no-remap", action="store_true", help="resize frames to the input size instead of "
+                    "remapping them into the model's virtual camera")
+    ap.add_argument("--keep-rate", action="store_true", help="feed every frame even if the camera is faster than "
+                    "the model's training rate (default: use every n-th frame, or refuse)")
+    ap.add_argument("--depth-model", default=None, help="(older spelling of --depth onnx:PATH) monocular depth ONNX")
+    ap.add_argument("--depth-preset", default="depth_anything_v2", help="preset of --depth-model")
     ap.add_argument("--gravity-window-s", type=float, default=GRAVITY_ALIGN_WINDOW_S,
                     help="IMU seconds after the first frame averaged for the initial gravity alignment")
     ap.add_argument("--steps-out", default=None, metavar="FILE.csv", help="also write one row per frame: outputs, "
@@ -164,7 +271,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         odo = run_sequence(args.model_dir, args.sequence_dir, args.threads, args.quiet, args.depth_model,
-                           args.depth_preset, args.gravity_window_s,
+                           args.depth_preset, args.gravity_window_s, depth=args.depth, camchain=args.camchain,
+                           focal_px=args.focal_px, remap=not args.no_remap, match_rate=not args.keep_rate,
                            on_step=(lambda *a: [h(*a) for h in hooks]) if hooks else None)
         odo.write_trajectory(args.out, args.format)
         if args.format == "kitti":

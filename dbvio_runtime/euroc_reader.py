@@ -3,7 +3,9 @@
 Layout (``SEQ/mav0/``): ``cam0/data.csv`` (``#timestamp [ns],filename``) with images in
 ``cam0/data/``; ``imu0/data.csv`` (``#timestamp [ns],w_xyz rad/s,a_xyz m/s^2``); optional
 ``depth0/data.csv`` + ``depth0/data/`` with one depth map per camera frame (same
-timestamps): ``.npy`` float metres, 16-bit PNG in millimetres, or float32 TIFF in metres.
+timestamps): ``.npy`` float metres, 16-bit PNG in millimetres, or float32 TIFF in metres;
+optional ``cam1/data.csv`` + ``cam1/data/``: the stereo partner (same timestamps as cam0).
+Calibration (``sensor.yaml``) is read by :func:`dbvio_runtime.sequence_rig.euroc_rig`.
 OpenCV reads BGR: frames are converted to RGB here, at the edge.  Every malformed file
 raises :class:`~dbvio_runtime.errors.DataFormatError` naming the file (and line).
 The training side's full loader is ``dbvio_train.data.euroc``; this one reads only what
@@ -63,6 +65,7 @@ class EurocSequence:
     frame_files: tuple[Path, ...]
     imu: NDArray[np.float64]  # (M, 7) [t_s, gyro, acc]
     depth_files: tuple[Path, ...] | None
+    right_files: tuple[Path, ...] | None = None
 
     @classmethod
     def open(cls, seq_dir: str | Path) -> EurocSequence:
@@ -97,34 +100,55 @@ class EurocSequence:
             if dt.shape != t.shape or np.any(dt != t):
                 raise DataFormatError("depth timestamps must equal the camera timestamps", depth_csv)
             depth_files = tuple(mav / "depth0" / "data" / r[1] for r in drows)
-        return cls(root, t, files, imu, depth_files)
+        right_files = None
+        cam1_csv = mav / "cam1" / "data.csv"
+        if cam1_csv.is_file():
+            rrows, rlines = _read_csv(cam1_csv, 2)
+            rt = np.array([_ns(r[0], cam1_csv, ln) for r, ln in zip(rrows, rlines)], dtype=np.int64)
+            if rt.shape != t.shape or np.any(rt != t):
+                raise DataFormatError("cam1 timestamps must equal cam0's (a synchronised stereo pair)", cam1_csv)
+            right_files = tuple(mav / "cam1" / "data" / r[1] for r in rrows)
+        return cls(root, t, files, imu, depth_files, right_files)
 
     def __len__(self) -> int:
         return len(self.frame_files)
 
     def load_rgb(self, i: int) -> NDArray[np.uint8]:
-        import cv2
+        return _read_rgb(self.frame_files[i])
 
-        path = self.frame_files[i]
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if img is None:
-            raise DataFormatError("cannot read image", path)
-        return np.ascontiguousarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+    def load_right(self, i: int) -> NDArray[np.uint8]:
+        """cam1's frame i as RGB (grey images come replicated, as cam0's)."""
+        if self.right_files is None:
+            raise DataFormatError("the sequence has no cam1 (stereo partner)", self.root)
+        return _read_rgb(self.right_files[i])
 
     def load_depth(self, i: int) -> NDArray[np.float32] | None:
         if self.depth_files is None:
             return None
         return read_depth_file(self.depth_files[i])
 
-    def imu_blocks(self) -> Iterator[tuple[int, float, NDArray[np.float64]]]:
-        """``(i, t_s, block)``: per frame, the IMU since the previous block up to the first sample >= t."""
+    def imu_blocks(self, time_offset_s: float = 0.0) -> Iterator[tuple[int, float, NDArray[np.float64]]]:
+        """``(i, t_s, block)``: per frame, the IMU since the previous block up to the first sample >= t.
+
+        ``t_s`` is the camera time; blocks are cut at ``t_s + time_offset_s`` (the frame in the
+        IMU clock, Kalibr's ``t_imu = t_cam + shift``), where the odometer will put the frame.
+        """
         t_imu = self.imu[:, 0]
         start = 0
         for i, t_ns in enumerate(self.frame_times_ns):
             t_s = float(t_ns) * 1e-9
-            end = min(int(np.searchsorted(t_imu, t_s, side="left")) + 1, t_imu.size)
+            end = min(int(np.searchsorted(t_imu, t_s + time_offset_s, side="left")) + 1, t_imu.size)
             yield i, t_s, self.imu[start:end]
             start = max(start, end)
+
+
+def _read_rgb(path: Path) -> NDArray[np.uint8]:
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise DataFormatError("cannot read image", path)
+    return np.ascontiguousarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
 
 
 def read_depth_file(path: Path) -> NDArray[np.float32]:

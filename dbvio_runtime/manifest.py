@@ -15,7 +15,9 @@ between ``export/`` (which writes it) and the runtime (which trusts nothing else
   concatenated into the 6 log-variances of ``[rotvec, trans]``, and ``variance_scale``
   ``{"rot", "trans"}``, the global factors calibrated on training data that multiply
   ``exp(logvar)`` (1 before calibration; ``calibration`` says how they were found);
-* ``preprocessing`` (input size, RGB order, ``x/255-0.5``, depth normalisation and source),
+* ``preprocessing`` (input size, RGB order, ``x/255-0.5``, depth normalisation and source;
+  optional ``camera``: the virtual camera the network was trained to see, ``{"K", "size_hw",
+  "distortion", "coeffs"}`` at the input size, and ``frame_interval_s``, the training frame interval),
   ``imu`` (samples per pair = k+1, rate hint), ``T_body_cam`` (4x4), ``meta`` (training info).
 
 Loading is defensive (hostile folders are expected, see issue 9): JSON only (no code runs),
@@ -125,6 +127,10 @@ class Manifest:
     precision: str = "fp32"
     meta: dict[str, Any] = field(default_factory=dict)
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
+    #: the virtual camera at the input size (a CameraModel; None: the manifest predates it)
+    camera: Any = None
+    #: the training frame interval (s; None: not recorded)
+    frame_interval_s: float | None = None
     #: tensors concatenated into the 6 log-variances of the pose outputs (empty: no uncertainty)
     logvar_outputs: tuple[str, ...] = ()
     #: calibrated factors on the predicted variances, (rotation, translation)
@@ -338,6 +344,11 @@ def parse_manifest(doc: Any, root: Path) -> Manifest:
     depth_source = _req(pre, "depth_source", str, "preprocessing")
     if depth_source not in ("required", "none"):
         raise ManifestError(f"manifest: preprocessing.depth_source must be 'required' or 'none', got {depth_source!r}")
+    camera = _camera(pre.get("camera"), (size[0], size[1]))
+    interval = pre.get("frame_interval_s")
+    if interval is not None and (not _is_number(interval) or not 0 < interval < math.inf):
+        raise ManifestError(f"manifest: preprocessing.frame_interval_s must be a positive number or null, "
+                            f"got {interval!r}")
 
     imu = _req(doc, "imu", dict, "manifest")
     k1 = _req(imu, "samples_per_pair", int, "imu")
@@ -377,6 +388,8 @@ def parse_manifest(doc: Any, root: Path) -> Manifest:
         precision=str(doc.get("precision", "fp32")),
         meta=doc.get("meta", {}) if isinstance(doc.get("meta", {}), dict) else {},
         raw=doc,
+        camera=camera,
+        frame_interval_s=None if interval is None else float(interval),
         logvar_outputs=logvars,
         variance_scale=vscale,
     )
@@ -396,6 +409,26 @@ def _uncertainty(u: Any) -> tuple[tuple[str, ...], tuple[float, float]]:
     if not all(0 < v < math.inf for v in scale):
         raise ManifestError(f"manifest: uncertainty.variance_scale must be positive and finite, got {sc!r}")
     return tuple(names), (scale[0], scale[1])
+
+
+def _camera(c: Any, size_hw: tuple[int, int]) -> Any:
+    """The optional ``preprocessing.camera`` as a CameraModel at the input size (None when absent)."""
+    if c is None:
+        return None
+    from .camera import CameraModel
+    from .errors import InputError
+
+    where = "preprocessing.camera"
+    K = np.asarray(_req(c, "K", list, where), dtype=object)
+    hw = _req(c, "size_hw", list, where)
+    if list(hw) != list(size_hw):
+        raise ManifestError(f"manifest: {where}.size_hw {hw} differs from preprocessing.input_size_hw {list(size_hw)}")
+    try:
+        K = np.array(K.tolist(), dtype=np.float64)
+        return CameraModel(int(hw[1]), int(hw[0]), K[0, 0], K[1, 1], K[0, 2], K[1, 2],
+                           str(c.get("distortion", "none")), tuple(c.get("coeffs", ())), source="manifest camera")
+    except (TypeError, ValueError, IndexError, InputError) as e:
+        raise ManifestError(f"manifest: {where} is not a valid camera: {e}") from None
 
 
 def _check_wiring(m: Manifest) -> None:

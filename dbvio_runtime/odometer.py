@@ -74,7 +74,7 @@ from .geometry import se3_exp_rt
 from .health import StepStatus, depth_coverage, frame_status, image_status, imu_status
 from .imu import DEFAULT_EDGE_TOLERANCE_S, AttitudeIntegrator, age_relative_rotation, gravity_alignment, resample_imu
 from .manifest import Manifest
-from .preprocess import check_depth_map, preprocess_depth, preprocess_rgb
+from .preprocess import as_rgb_frame, check_depth_map, preprocess_depth, preprocess_rgb
 from .schedule import CONV_GRAPHS, GraphRunner, graph_levels, resolve_threads, thread_plan
 from .uncertainty import propagate_pose_covariance, step_covariance
 
@@ -265,7 +265,8 @@ class Odometer:
     """Torch-free DB-VIO streaming inference over the manifest's ONNX graphs."""
 
     def __init__(self, manifest: Manifest, sessions: dict[str, Any], options: OdometerOptions | None = None,
-                 depth_source: Any = None):
+                 depth_source: Any = None, camera: Any = None, T_body_cam: ArrayLike | None = None,
+                 time_offset_s: float = 0.0):
         self.manifest = manifest
         self.options = options or OdometerOptions()
         self._sessions = sessions
@@ -276,7 +277,7 @@ class Odometer:
         self._pose = np.eye(4)  # reset() below keeps these when asked to (not on construction)
         self._pose_cov = np.zeros((6, 6))
         self._times, self._poses = [], []
-        self._R_bc = manifest.R_bc
+        self._setup_rig(camera, T_body_cam, time_offset_s)
         self._model_id = manifest.raw.get("model_id") or "|".join(g.sha256 for g in manifest.graphs)
         workers = resolve_threads(self.options.threads) if self.options.parallel else 1
         self._runner = GraphRunner(sessions, graph_levels(manifest), workers)
@@ -286,11 +287,18 @@ class Odometer:
     @classmethod
     def from_dir(cls, model_dir: str | Path, providers: list[str] | tuple[str, ...] | None = None,
                  threads: int | None = None, options: OdometerOptions | None = None,
-                 depth_source: Any = None) -> Odometer:
+                 depth_source: Any = None, camera: Any = None, T_body_cam: ArrayLike | None = None,
+                 time_offset_s: float = 0.0) -> Odometer:
         """Load ``model_dir`` (manifest, sha256-checked graphs, I/O-checked sessions).
 
         ``providers`` / ``threads`` override the options' fields; ``depth_source`` (e.g. an
         :class:`~dbvio_runtime.depth.OnnxDepthSource`) supplies depth when step gets none.
+
+        The rig (see :meth:`_setup_rig`): ``camera`` (a :class:`~dbvio_runtime.camera.CameraModel`)
+        is the real camera, whose frames (and depth maps) are remapped into the manifest's virtual
+        camera; ``T_body_cam`` (4x4, IMU <- camera) the real rig's extrinsics for AGE and gravity
+        alignment (default: the training rig's, ``manifest.T_body_cam``); ``time_offset_s`` is added
+        to every frame timestamp (Kalibr's ``timeshift_cam_imu``: ``t_imu = t_cam + shift``).
         """
         opts = options or OdometerOptions()
         if providers is not None or threads is not None:
@@ -299,7 +307,7 @@ class Odometer:
             opts = replace(opts, providers=tuple(providers) if providers is not None else opts.providers,
                            threads=threads if threads is not None else opts.threads)
         manifest = Manifest.load(model_dir, verify=False)
-        return cls(manifest, load_sessions(manifest, opts), opts, depth_source)
+        return cls(manifest, load_sessions(manifest, opts), opts, depth_source, camera, T_body_cam, time_offset_s)
 
     @property
     def initialised(self) -> bool:
@@ -474,17 +482,67 @@ class Odometer:
             return preprocess_depth(depth, self._h, self._w, self.manifest.depth_normalisation)
         return self.depth_source(frame, self._h, self._w, self.manifest.depth_normalisation)
 
+    # ------------------------------------------------------------------ rig
+    def _setup_rig(self, camera: Any, T_body_cam: ArrayLike | None, time_offset_s: float) -> None:
+        """The real rig: camera remap, extrinsics and clock offset (validated once, here).
+
+        Why: the network was trained on one camera and one rig.  A sequence from another rig
+        must show the network the virtual camera's geometry (``CameraRemap``) and must integrate
+        AGE and align gravity with its own ``R_bc``; with the training rig's the attitude prior
+        would be rotated by the difference between the two mountings.
+        """
+        from .camera import CameraModel, CameraRemap, check_rigid
+        from .errors import CameraMismatchError, DbvioRuntimeError
+
+        self.camera, self._remap = camera, None
+        if camera is not None:
+            if not isinstance(camera, CameraModel):
+                raise InputError(f"camera: expected a dbvio_runtime.camera.CameraModel, got {type(camera).__name__}")
+            if self.manifest.camera is None:
+                raise CameraMismatchError("camera given, but the model folder records no virtual camera "
+                                          "(preprocessing.camera): re-export it with this version to remap frames")
+            self._remap = CameraRemap(camera, self.manifest.camera)
+        if T_body_cam is None:
+            self.T_body_cam = np.array(self.manifest.T_body_cam, dtype=np.float64)
+        else:
+            try:
+                self.T_body_cam = check_rigid(_asarray(T_body_cam, "T_body_cam"), None, "T_body_cam")
+            except DbvioRuntimeError as e:
+                raise InputError(str(e)) from None
+        self._R_bc = self.T_body_cam[:3, :3].copy()
+        if isinstance(time_offset_s, bool) or not isinstance(time_offset_s, numbers.Real) \
+                or not np.isfinite(float(time_offset_s)) or abs(float(time_offset_s)) > 10.0:
+            raise InputError(f"time_offset_s must be a finite number of seconds (|offset| <= 10), got {time_offset_s!r}")
+        self.time_offset_s = float(time_offset_s)
+
+    @property
+    def R_bc(self) -> NDArray[np.float64]:
+        """The rotation this odometer integrates AGE with (the real rig's, else the training rig's)."""
+        return self._R_bc.copy()
+
+    def _to_virtual_camera(self, frame: NDArray[np.uint8], depth: object) -> tuple[NDArray[np.uint8], object]:
+        """Frame (and, for DGF models, depth) remapped into the model's virtual camera (pure)."""
+        if self._remap is None:
+            return frame, depth
+        frame = self._remap.frame(frame)
+        if depth is not None and self.manifest.depth_required:
+            depth = self._remap.depth(check_depth_map(_asarray(depth, "depth")))
+        return frame, depth
+
     # ------------------------------------------------------------------ step
     def step(self, frame: ArrayLike, imu: ArrayLike, timestamp: float | None = None,
              depth: ArrayLike | None = None, R_world_cam0: ArrayLike | None = None) -> StepResult:
         """Process one frame and the IMU since the previous one (see the module docstring)."""
-        frame_a = _asarray(frame, "frame")
+        frame_a = as_rgb_frame(_asarray(frame, "frame"))  # grey (H, W) / (H, W, 1) -> 3 channels
         if frame_a.dtype != np.uint8 or frame_a.ndim != 3 or frame_a.shape[2] != 3:
-            raise InputError(f"frame: expected uint8 (H, W, 3) RGB, got {frame_a.dtype} {frame_a.shape}")
+            raise InputError(f"frame: expected uint8 (H, W, 3) RGB or (H, W) grey, got {frame_a.dtype} {frame_a.shape}")
+        frame_a, depth = self._to_virtual_camera(frame_a, depth)  # checks the camera's resolution
         if self._frame_shape is not None and frame_a.shape != self._frame_shape:
             raise InputError(f"frame: size {frame_a.shape} differs from the stream's {self._frame_shape}")
         block = self._check_imu_block(imu)
         t = self._check_time(timestamp, block)
+        if timestamp is not None:
+            t += self.time_offset_s  # camera clock -> IMU clock (Kalibr: t_imu = t_cam + shift)
         if not self._initialised:
             return self._first_step(frame_a, block, t, depth, R_world_cam0)
         if R_world_cam0 is not None:

@@ -2,8 +2,14 @@
 
 * RGB: ``uint8 (H, W, 3)`` in **RGB** order -> ``float32 (3, h, w)`` = ``x / 255 - 0.5``,
   resized with ``cv2.INTER_AREA`` to the model's input size.
+* Grey frames ``uint8 (H, W)`` / ``(H, W, 1)`` (EuRoC cam0, most VIO rigs) are replicated to
+  three channels (:func:`as_rgb_frame`): the network was trained on colour, and R = G = B is
+  the colour image a grey sensor would give.
 * Depth: ``float32 (H, W)`` metres -> ``float32 (1, h, w)`` **normalised inverse depth**
   ``d_min / clip(d, d_min, d_max)`` in ``(0, 1]``; holes (0, negative, NaN, Inf) become 0.
+  :class:`DepthNormalisation` is the one definition: training reads it from its config and
+  records it in the checkpoint, export copies it into the manifest, the runtime reads it from
+  there; :func:`preprocess_depth` has no default for it, so no caller can silently use another.
   Inverse depth is bounded, emphasises the near field that carries translation, and maps
   the far background (sky, which has no depth) to ~0 without a special case.
 """
@@ -23,10 +29,30 @@ RGB_OFFSET = -0.5
 
 @dataclass(frozen=True)
 class DepthNormalisation:
-    """How metric depth becomes network input (recorded in the manifest)."""
+    """How metric depth becomes network input (recorded in the manifest).
+
+    The field values are the training configs' standard ones (``[data] depth_min_m`` /
+    ``depth_max_m``); a model's own are in its manifest (``Manifest.depth_normalisation``).
+    """
 
     min_depth_m: float = 0.5
     max_depth_m: float = 100.0
+
+    def __post_init__(self) -> None:
+        lo, hi = float(self.min_depth_m), float(self.max_depth_m)
+        if not (0 < lo < hi < float("inf")):
+            raise InputError(f"depth normalisation needs 0 < min_depth_m < max_depth_m, got {lo}, {hi}")
+
+    def to_dict(self) -> dict[str, float]:
+        return {"min_depth_m": float(self.min_depth_m), "max_depth_m": float(self.max_depth_m)}
+
+    def inverse(self, depth_m: NDArray[np.floating]) -> NDArray[np.float32]:
+        """Metres -> normalised inverse depth ``d_min / clip(d, d_min, d_max)``; holes -> 0."""
+        d = np.asarray(depth_m, dtype=np.float32)
+        valid = np.isfinite(d) & (d > 0)
+        inv = np.zeros(d.shape, dtype=np.float32)
+        inv[valid] = np.float32(self.min_depth_m) / np.clip(d[valid], self.min_depth_m, self.max_depth_m)
+        return inv
 
 
 def _resize(img: NDArray, height: int, width: int) -> NDArray:
@@ -44,6 +70,18 @@ def check_rgb_frame(frame: object, name: str = "frame") -> NDArray[np.uint8]:
         raise InputError(f"{name}: expected dtype uint8 (RGB, H x W x 3), got {a.dtype}")
     if a.ndim != 3 or a.shape[2] != 3 or a.shape[0] < 8 or a.shape[1] < 8:
         raise InputError(f"{name}: expected shape (H, W, 3) with H, W >= 8, got {a.shape}")
+    return a
+
+
+def as_rgb_frame(frame: object, name: str = "frame") -> NDArray[np.uint8]:
+    """A uint8 frame as ``(H, W, 3)``: grey ``(H, W)`` / ``(H, W, 1)`` is replicated; others pass unchanged.
+
+    Only the channel count is adapted: dtype and size rules stay :func:`check_rgb_frame`'s.
+    """
+    a = np.asarray(frame)
+    if a.dtype == np.uint8 and (a.ndim == 2 or (a.ndim == 3 and a.shape[2] == 1)):
+        g = a.reshape(a.shape[0], a.shape[1])
+        return np.ascontiguousarray(np.repeat(g[:, :, None], 3, axis=2))
     return a
 
 
@@ -69,12 +107,11 @@ def check_depth_map(depth: object, name: str = "depth") -> NDArray[np.float32]:
 
 
 def preprocess_depth(
-    depth_m: NDArray[np.floating], height: int, width: int, norm: DepthNormalisation = DepthNormalisation()
+    depth_m: NDArray[np.floating], height: int, width: int, norm: DepthNormalisation
 ) -> NDArray[np.float32]:
-    """``float (H, W) metres -> float32 (1, height, width)`` normalised inverse depth."""
-    d = check_depth_map(depth_m)
-    valid = np.isfinite(d) & (d > 0)
-    inv = np.zeros(d.shape, dtype=np.float32)
-    inv[valid] = norm.min_depth_m / np.clip(d[valid], norm.min_depth_m, norm.max_depth_m)
+    """``float (H, W) metres -> float32 (1, height, width)`` normalised inverse depth (``norm``: the model's)."""
+    if not isinstance(norm, DepthNormalisation):
+        raise InputError(f"preprocess_depth: norm must be the model's DepthNormalisation, got {type(norm).__name__}")
+    inv = norm.inverse(check_depth_map(depth_m))
     # resize the inverse depth (holes are 0 = "far"), so averaging never invents near depth
     return np.ascontiguousarray(_resize(inv, height, width)[None])

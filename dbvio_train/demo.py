@@ -157,7 +157,8 @@ def _calibration(train_seqs: list, cfg, n_pairs: int) -> list[tuple[np.ndarray, 
         seq = train_seqs[int(rng.integers(len(train_seqs)))]
         i = int(rng.integers(len(seq.times_s) - 1))
         rgb = np.concatenate([preprocess_rgb(seq.load_rgb(j), cfg.height, cfg.width) for j in (i, i + 1)])
-        dep = np.concatenate([preprocess_depth(seq.load_depth(j), cfg.height, cfg.width) for j in (i, i + 1)])
+        dep = np.concatenate([preprocess_depth(seq.load_depth(j), cfg.height, cfg.width, cfg.depth_normalisation)
+                              for j in (i, i + 1)])
         out.append((rgb, dep))
     return out
 
@@ -240,6 +241,7 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     import torch
 
     from dbvio_runtime.trajectory_io import read_tum
+    from dbvio_train.data.rig import rig_meta
     from dbvio_train.data.synthetic import write_euroc
     from dbvio_train.eval.plots import plot_error_vs_length, plot_rpe_per_axis, plot_trajectories_top_view
     from dbvio_train.eval.tables import SequenceScores, results_table_markdown
@@ -288,7 +290,9 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     commit = git_commit() or ""
     meta = {"dataset": "dbvio-demo synthetic (car + KITTI 00 replay)", "commit": commit,
             "train_sequences": [s.name for s in train_seqs], "T_body_cam": train_seqs[0].T_bc.tolist(),
-            "imu_rate_hz": 100.0, "checkpoint": str(result.checkpoint_path)}
+            "imu_rate_hz": 100.0, "checkpoint": str(result.checkpoint_path),
+            # virtual camera, frame interval, depth normalisation (what the runtime matches a sequence to)
+            **rig_meta(train_seqs, model.cfg.height, model.cfg.width, model.cfg.depth_normalisation)}
     calib = _calibration(train_seqs, model.cfg, plan.calibration_pairs)
     export_model(model, out / "model", meta=meta, int8=True, calibration=calib, decoder="dual")
     export_model(model, out / "model_no_db", meta={**meta, "ablation": "no_db"}, decoder="single")

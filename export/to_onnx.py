@@ -233,6 +233,10 @@ def _manifest_doc(model: Any, graphs: list[dict], pieces: list[GraphPiece], meta
             "depth_normalisation": {"min_depth_m": depth_norm.min_depth_m, "max_depth_m": depth_norm.max_depth_m,
                                     "formula": "min_depth_m / clip(depth_m, min, max); holes -> 0"},
             "depth_source": "required" if cfg.use_dgf else "none",
+            # the camera the network learned to see (K at the input size) and the frame interval its
+            # displacements are per: the runtime remaps other cameras into it and matches the rate
+            "camera": meta.get("camera"),
+            "frame_interval_s": meta.get("frame_interval_s"),
         },
         "imu": {"samples_per_pair": cfg.imu_samples, "rate_hint_hz": imu_rate_hint_hz,
                 "channels": ["gyro_xyz_rad_s", "acc_xyz_m_s2"], "phi_channels": ["phi_xyz_rad"],
@@ -258,8 +262,11 @@ def export_model(model: Any, out_dir: str | Path, meta: dict[str, Any] | None = 
     """Export ``model`` (a ``DBVIO``) into ``out_dir``; returns the folder.
 
     ``meta`` is stored as the manifest's training metadata (dataset, commit, metrics...);
-    its optional ``T_body_cam`` (4x4), ``depth_normalisation`` ({min_depth_m, max_depth_m})
-    and ``imu_rate_hz`` fill the matching manifest fields (identity / defaults otherwise).
+    its optional ``T_body_cam`` (4x4), ``imu_rate_hz``, ``camera`` (the virtual camera at the
+    input size) and ``frame_interval_s`` fill the matching manifest fields (identity / absent
+    otherwise; :func:`dbvio_train.data.rig.rig_meta` makes them).  The depth normalisation is
+    the model's own (``model.cfg.depth_normalisation``); a ``meta["depth_normalisation"]`` that
+    disagrees with it is an error, never silently preferred.
     ``calibration`` (for ``int8``): see :func:`export.quantize.calibration_inputs`.
     """
     meta = dict(meta or {})
@@ -278,8 +285,10 @@ def export_model(model: Any, out_dir: str | Path, meta: dict[str, Any] | None = 
             entry["parity_max_abs"] = err
             graphs.append(entry)
         T_bc = np.asarray(meta.get("T_body_cam", np.eye(4)), dtype=np.float64)
-        dn = meta.get("depth_normalisation") or {}
-        depth_norm = DepthNormalisation(**dn) if dn else DepthNormalisation()
+        depth_norm = model.cfg.depth_normalisation
+        dn = meta.get("depth_normalisation")
+        if dn and DepthNormalisation(float(dn["min_depth_m"]), float(dn["max_depth_m"])) != depth_norm:
+            raise ValueError(f"meta depth_normalisation {dn} disagrees with the model's own {depth_norm}")
         rate = meta.get("imu_rate_hz")
         doc = _manifest_doc(model, graphs, pieces, meta, T_bc, depth_norm, "fp32", rate)
         if torchscript:

@@ -77,7 +77,13 @@ def test_window_dataset_items():
     from dbvio_train.data.windows import VioWindowDataset
 
     seq = make_sequence("car", seconds=3.0, seed=0, height=32, width=64)
-    ds = VioWindowDataset([seq], seq_len=11, k=10, height=32, width=64, use_depth=True)
+    from dbvio_runtime.errors import InputError
+    from dbvio_runtime.preprocess import DepthNormalisation
+
+    with pytest.raises(InputError, match="depth_norm"):  # no silent default normalisation
+        VioWindowDataset([seq], seq_len=11, k=10, height=32, width=64, use_depth=True)
+    norm = DepthNormalisation(0.7, 60.0)
+    ds = VioWindowDataset([seq], seq_len=11, k=10, height=32, width=64, use_depth=True, depth_norm=norm)
     assert len(ds) == 3  # 31 frames, stride 10
     item = ds[1]
     shapes = {k: tuple(v.shape) for k, v in item.items()}
@@ -85,7 +91,7 @@ def test_window_dataset_items():
     assert shapes["imu"] == (10, 11, 6) and shapes["phi"] == (10, 11, 3) and shapes["rel_pose"] == (10, 6)
     assert all(v.dtype == torch.float32 for v in item.values())
     np.testing.assert_array_equal(item["rgb"][0].numpy(), preprocess_rgb(seq.load_rgb(10), 32, 64))
-    np.testing.assert_array_equal(item["depth"][3].numpy(), preprocess_depth(seq.load_depth(13), 32, 64))
+    np.testing.assert_array_equal(item["depth"][3].numpy(), preprocess_depth(seq.load_depth(13), 32, 64, norm))
     np.testing.assert_allclose(item["imu"].numpy(), seq.imu_windows(10)[10:20, :, 1:], rtol=1e-6)
     np.testing.assert_allclose(item["phi"].numpy(), seq.age_phi(10)[10:20], rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(item["rel_pose"].numpy(), seq.relative_pose_labels()[10:20], rtol=1e-5, atol=1e-6)

@@ -81,7 +81,8 @@ def bad_calls(stream):
     nan_depth = g["depth"].copy()
     return [
         ("frame float", dict(g, frame=f.astype(np.float32)), InputError),
-        ("frame gray", dict(g, frame=f[..., 0]), InputError),
+        # grey uint8 (H, W) is accepted (replicated to RGB); grey of another dtype is not
+        ("frame gray float", dict(g, frame=f[..., 0].astype(np.float32)), InputError),
         ("frame 4 channels", dict(g, frame=np.concatenate([f, f[..., :1]], -1)), InputError),
         ("frame other size", dict(g, frame=np.ascontiguousarray(f[:-2])), InputError),
         ("frame tiny", dict(g, frame=f[:4, :4]), InputError),

@@ -30,7 +30,8 @@ def test_training_pipeline_and_runtime_agree_on_a_synthetic_euroc_sequence(tmp_p
         model_dir = export_model(model, tmp_path / "model", exporter="torchscript",
                                  meta={"T_body_cam": seq.T_bc, "dataset": "synthetic mav seed 3 (held out)"})
 
-    ds = VioWindowDataset([seq], seq_len=len(seq), k=cfg.imu_samples - 1, height=cfg.height, width=cfg.width)
+    ds = VioWindowDataset([seq], seq_len=len(seq), k=cfg.imu_samples - 1, height=cfg.height, width=cfg.width,
+                          depth_norm=cfg.depth_normalisation)
     item = ds[0]
     with torch.no_grad(), torch_threads(1):
         ref, _ = model(item["rgb"][None], item["depth"][None], item["imu"][None], item["phi"][None])

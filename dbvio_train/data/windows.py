@@ -74,7 +74,7 @@ class VioWindowDataset(Dataset):
         width: int = 128,
         use_depth: bool = True,
         augment: bool | Augmentation = False,
-        depth_norm: DepthNormalisation = DepthNormalisation(),
+        depth_norm: DepthNormalisation | None = None,
         seed: int = 0,
     ):
         if seq_len < 2:
@@ -107,6 +107,9 @@ class VioWindowDataset(Dataset):
                 f"sequence {seq.name!r} has no depth but use_depth=True (a DGF model would train on zeros): "
                 "provide depth maps (EuRoC mav0/depth0, KITTI sequences/XX/depth_2) or use use_dgf=false"
             )
+        if self.use_depth and not isinstance(self.depth_norm, DepthNormalisation):
+            raise InputError("use_depth=True needs depth_norm: the model's DepthNormalisation "
+                             "(ModelConfig.depth_normalisation), so training normalises depth as its export will")
         if self.use_depth:
             depth = np.empty((n, 1, self.height, self.width), dtype=np.float32)
         for i in range(n):

@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any, Mapping
 
 from dbvio_runtime.errors import InputError
+from dbvio_runtime.preprocess import DepthNormalisation
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,9 @@ class ModelConfig:
         cmf_dim, cmf_heads: token width and attention heads of the cross-modal fusion.
         hidden_size, lstm_layers: each branch's LSTM.
         dropout: dropout probability (active in training mode only).
+        depth_min_m, depth_max_m: the depth normalisation of the DGF input, ``d_min / clip(d, d_min,
+            d_max)`` (:class:`dbvio_runtime.preprocess.DepthNormalisation`): the model's own setting,
+            used by its training windows, its evaluation and its export (the manifest records it).
         predict_uncertainty: each branch head also predicts a per-step diagonal log-variance of
             its outputs (``Branch.logvar_head``), trained by the Gaussian NLL beside the paper's
             loss (:func:`dbvio_train.losses.gaussian_nll`) -- dbvio's addition for downstream
@@ -56,6 +60,8 @@ class ModelConfig:
     hidden_size: int = 128
     lstm_layers: int = 2
     dropout: float = 0.2
+    depth_min_m: float = 0.5
+    depth_max_m: float = 100.0
     predict_uncertainty: bool = False
 
     def __post_init__(self) -> None:
@@ -83,6 +89,12 @@ class ModelConfig:
                 )
         if self.cmf_dim % self.cmf_heads:
             raise InputError(f"ModelConfig.cmf_dim={self.cmf_dim} must be a multiple of cmf_heads={self.cmf_heads}")
+        self.depth_normalisation  # noqa: B018 -- validates depth_min_m < depth_max_m
+
+    @property
+    def depth_normalisation(self) -> DepthNormalisation:
+        """The model's depth normalisation (the one definition shared with the runtime)."""
+        return DepthNormalisation(float(self.depth_min_m), float(self.depth_max_m))
 
     @classmethod
     def paper(cls) -> "ModelConfig":
@@ -105,6 +117,7 @@ class ModelConfig:
         d = asdict(self)
         d["width_mult"] = float(d["width_mult"])
         d["dropout"] = float(d["dropout"])
+        d["depth_min_m"], d["depth_max_m"] = float(d["depth_min_m"]), float(d["depth_max_m"])
         return d
 
     @classmethod

@@ -38,7 +38,8 @@ def predict_relative_poses(model, sequence, decoder: str | None = None, window: 
     cfg = model.cfg
     # one item per pair (seq_len 2, stride 1); windows are stitched from consecutive pairs
     pairs = VioWindowDataset([sequence], seq_len=2, stride=1, k=cfg.imu_samples - 1, height=cfg.height,
-                             width=cfg.width, use_depth=cfg.use_dgf, augment=False)
+                             width=cfg.width, use_depth=cfg.use_dgf, augment=False,
+                             depth_norm=cfg.depth_normalisation)
     n_pairs = len(pairs)
     dev = next(model.parameters()).device
     was_training = model.training

@@ -199,6 +199,7 @@ def _build_dataset(cfg: TrainConfig, mcfg, sequences) -> Dataset:
         width=mcfg.width,
         use_depth=mcfg.use_dgf,
         augment=cfg.data.augment,
+        depth_norm=mcfg.depth_normalisation,
         seed=cfg.seed,
     )
 
@@ -243,19 +244,12 @@ def _next_position(cfg: TrainConfig, stage_i: int, epoch: int, batch: int, steps
     return stage_i, epoch, batch
 
 
-def _rig_meta(sequences) -> dict[str, Any]:
-    """The camera-IMU rig the model was trained on (the export's manifest needs ``R_bc`` for AGE).
+def _rig_meta(sequences, mcfg) -> dict[str, Any]:
+    """The rig, virtual camera, frame interval and depth normalisation the model was trained on
+    (the export's manifest needs them; :func:`dbvio_train.data.rig.rig_meta`)."""
+    from dbvio_train.data.rig import rig_meta
 
-    Recorded only when every sequence shares one ``T_bc``; the IMU rate from the first.
-    """
-    rigs = [np.asarray(s.T_bc, dtype=np.float64) for s in sequences if getattr(s, "T_bc", None) is not None]
-    out: dict[str, Any] = {}
-    if rigs and all(np.allclose(r, rigs[0], atol=1e-12) for r in rigs):
-        out["T_body_cam"] = rigs[0].tolist()
-    imu = getattr(sequences[0], "imu", None) if sequences else None
-    if imu is not None and len(imu) > 1:
-        out["imu_rate_hz"] = float((len(imu) - 1) / (imu[-1, 0] - imu[0, 0]))
-    return out
+    return rig_meta(sequences, mcfg.height, mcfg.width, mcfg.depth_normalisation)
 
 
 def train(
@@ -308,7 +302,7 @@ def train(
             "world_size": ctx.world_size,
             "metrics": {},
         }
-        meta.update(_rig_meta(sequences))
+        meta.update(_rig_meta(sequences, mcfg))
 
         position = (0, 0, 0)
         step = 0

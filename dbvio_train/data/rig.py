@@ -1,0 +1,58 @@
+"""What the manifest must know about the data a model was trained on: rig, virtual camera, frame
+interval, depth normalisation (one helper for ``dbvio-train`` and ``dbvio-demo``).
+
+Why: the runtime needs the camera the network learned to see (to remap another camera into it),
+the frame interval its displacements are per (to decimate a faster camera or refuse), and the
+exact depth normalisation of training (so runtime depth reaches the network on the same scale).
+Each is recorded only when every training sequence agrees on it; a mixed training set records
+nothing for that field (the runtime then cannot remap / check, and says so).
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence as TypingSequence
+from typing import Any
+
+import numpy as np
+
+from dbvio_runtime.camera import CameraModel
+from dbvio_runtime.preprocess import DepthNormalisation
+
+#: relative spread of the frame intervals (between sequences) still recorded as one interval
+FRAME_INTERVAL_TOLERANCE = 0.02
+
+
+def sequence_camera(seq: Any) -> CameraModel:
+    """The sequence's camera (``seq.camera`` when it has one, else its pinhole ``K`` and size)."""
+    cam = getattr(seq, "camera", None)
+    return cam if isinstance(cam, CameraModel) else CameraModel.pinhole(seq.K, seq.image_size, source=seq.name)
+
+
+def rig_meta(sequences: TypingSequence[Any], height: int, width: int,
+             depth_norm: DepthNormalisation) -> dict[str, Any]:
+    """Manifest fields of the training data: ``T_body_cam``, ``imu_rate_hz``, ``camera`` (the
+    virtual camera at the network input size), ``frame_interval_s``, ``depth_normalisation``."""
+    out: dict[str, Any] = {"depth_normalisation": depth_norm.to_dict()}
+    rigs = [np.asarray(s.T_bc, dtype=np.float64) for s in sequences if getattr(s, "T_bc", None) is not None]
+    if rigs and all(np.allclose(r, rigs[0], atol=1e-12) for r in rigs):
+        out["T_body_cam"] = rigs[0].tolist()
+    imu = getattr(sequences[0], "imu", None) if sequences else None
+    if imu is not None and len(imu) > 1:
+        out["imu_rate_hz"] = float((len(imu) - 1) / (imu[-1, 0] - imu[0, 0]))
+    if not sequences:
+        return out
+    cams = [sequence_camera(s).scaled(height, width) for s in sequences]
+    if all(np.allclose(c.K, cams[0].K, rtol=1e-6, atol=1e-6) and c.distortion == cams[0].distortion
+           and np.allclose(c.coeffs, cams[0].coeffs) for c in cams):
+        out["camera"] = cams[0].to_dict()
+    else:
+        warnings.warn("training sequences have different cameras: the manifest records no virtual camera "
+                      "(the runtime cannot remap other cameras into it)", stacklevel=2)
+    intervals = np.array([float(np.median(np.diff(s.times_s))) for s in sequences])
+    if np.ptp(intervals) <= FRAME_INTERVAL_TOLERANCE * intervals.min():
+        out["frame_interval_s"] = float(np.median(intervals))
+    else:
+        warnings.warn(f"training sequences have different frame intervals {sorted(set(intervals.round(4)))} s: "
+                      "the manifest records none (the runtime cannot match the frame rate)", stacklevel=2)
+    return out

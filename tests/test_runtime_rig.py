@@ -1,0 +1,287 @@
+"""Real sensors through the runtime: the manifest's virtual camera / frame interval / depth
+normalisation, grey frames, the camera remap, the sequence's own T_body_cam and clock offset,
+frame-rate matching, and ``dbvio-run --depth given|stereo|onnx:...`` / ``--camchain``."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from dbvio_runtime import Odometer  # noqa: E402
+from dbvio_runtime.camera import CameraModel, CameraRemap  # noqa: E402
+from dbvio_runtime.cli import main as run_main  # noqa: E402
+from dbvio_runtime.cli import parse_depth_mode, run_sequence  # noqa: E402
+from dbvio_runtime.errors import CameraMismatchError, DbvioRuntimeError, FrameRateError, InputError  # noqa: E402
+from dbvio_runtime.imu import gravity_alignment  # noqa: E402
+from dbvio_runtime.preprocess import DepthNormalisation, preprocess_rgb  # noqa: E402
+from dbvio_runtime.sequence_rig import decimation_factor, euroc_rig  # noqa: E402
+from dbvio_runtime.trajectory_io import read_tum  # noqa: E402
+from dbvio_train.data.rig import rig_meta  # noqa: E402
+from dbvio_train.data.synthetic import make_sequence, write_euroc  # noqa: E402
+from runtime_streams import tiny_model, torch_threads  # noqa: E402
+
+H, W = 32, 64
+
+
+@pytest.fixture(scope="module")
+def train_seq():
+    """The 'training' data: a 10 Hz car drive at 64x128 (the model's input is 32x64)."""
+    return make_sequence("car", seconds=1.0, height=64, width=128, seed=21)
+
+
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory, train_seq):
+    """A tiny DGF model with its own depth normalisation, exported with the training rig's meta."""
+    from export.to_onnx import export_model
+
+    model = tiny_model(seed=3, depth_min_m=0.7, depth_max_m=60.0)
+    meta = {"dataset": "synthetic (tests)", **rig_meta([train_seq], H, W, model.cfg.depth_normalisation)}
+    with torch_threads(1):
+        return export_model(model, tmp_path_factory.mktemp("rig") / "model", exporter="torchscript", meta=meta)
+
+
+def test_manifest_records_camera_interval_and_the_models_normalisation(model_dir, train_seq, tmp_path):
+    from dbvio_runtime.manifest import Manifest
+    from export.to_onnx import export_model
+
+    m = Manifest.load(model_dir)
+    assert m.camera == train_seq.camera.scaled(H, W)
+    assert m.camera.cx == pytest.approx((63.5 + 0.5) / 2 - 0.5)  # OpenCV pixel centres, scaled
+    assert m.frame_interval_s == pytest.approx(0.1)
+    assert m.depth_normalisation == DepthNormalisation(0.7, 60.0)  # the model's, not the class defaults
+    # a meta normalisation that disagrees with the model's is an error, not silently used
+    with pytest.raises(ValueError, match="disagrees"):
+        export_model(tiny_model(seed=3), tmp_path / "m2", exporter="torchscript",
+                     meta={"depth_normalisation": {"min_depth_m": 0.7, "max_depth_m": 60.0}})
+
+
+def test_preprocess_depth_has_no_default_normalisation():
+    from dbvio_runtime.preprocess import preprocess_depth
+
+    with pytest.raises(TypeError):
+        preprocess_depth(np.ones((16, 16), np.float32), 8, 8)  # noqa -- the argument is required
+    with pytest.raises(InputError, match="DepthNormalisation"):
+        preprocess_depth(np.ones((16, 16), np.float32), 8, 8, None)
+
+
+def _imu_blocks(seq):
+    t_imu = seq.imu[:, 0]
+    start = 0
+    for t in seq.times_s:
+        end = int(np.searchsorted(t_imu, t, side="left")) + 1
+        yield seq.imu[start:end]
+        start = end
+
+
+def test_grey_frames_are_replicated(model_dir, train_seq):
+    runs = {}
+    for kind in ("rgb", "hw", "hw1"):
+        odo = Odometer.from_dir(model_dir, threads=1)
+        poses = []
+        for i, block in zip(range(5), _imu_blocks(train_seq)):
+            grey = train_seq.load_rgb(i)[..., 1]
+            frame = {"rgb": np.repeat(grey[..., None], 3, 2), "hw": grey, "hw1": grey[..., None]}[kind]
+            poses.append(odo.step(frame, block, timestamp=float(train_seq.times_s[i]),
+                                  depth=train_seq.load_depth(i)).pose)
+        runs[kind] = np.array(poses)
+    np.testing.assert_array_equal(runs["hw"], runs["rgb"])
+    np.testing.assert_array_equal(runs["hw1"], runs["rgb"])
+    odo = Odometer.from_dir(model_dir, threads=1)
+    with pytest.raises(InputError, match="uint8"):  # the other validation rules still hold
+        odo.step(np.zeros((64, 128), np.float32), train_seq.imu[:5], timestamp=0.0, depth=train_seq.load_depth(0))
+
+
+def test_remap_shows_the_network_the_virtual_cameras_view(model_dir, train_seq):
+    """A distorted, differently sized camera: with the remap the network input matches the virtual
+    camera's rendering; resized without it, it does not."""
+    # render the scene in a high-res pinhole camera with the virtual camera's field of view, then
+    # warp it into a 'real' camera with barrel distortion, another focal length and resolution
+    virt = train_seq.camera
+    hi = virt.scaled(256, 512)
+    from dbvio_train.data.synthetic.render import render_frame
+
+    K_hi = hi.K.copy()
+    K_hi[:2, 2] += 0.5  # the renderer's corner-origin convention
+    img_hi, _ = render_frame(train_seq.scene, train_seq.T_world_cam[0], K_hi, 256, 512)
+    real = CameraModel(200, 120, 80.0, 80.5, 101.0, 58.0, "radtan", (-0.2, 0.04, 0.001, -0.0005))
+    real_img = CameraRemap(hi, real, oversample=1).frame(img_hi)  # what the real camera sees
+
+    def net_input(odo, frame):
+        odo.reset()
+        odo.step(frame, train_seq.imu[:60], timestamp=0.0, depth=np.full(frame.shape[:2], 5.0, np.float32))
+        return odo.state().prev_rgb
+
+    ideal = preprocess_rgb(train_seq.load_rgb(0), H, W)
+    with_remap = net_input(Odometer.from_dir(model_dir, threads=1, camera=real), real_img)
+    without = net_input(Odometer.from_dir(model_dir, threads=1), real_img)
+    seen = np.abs(with_remap).sum(0) > 0  # the real camera sees most, not all, of the virtual view
+    assert seen.mean() > 0.6
+    err_remap = np.abs(with_remap - ideal)[:, seen].mean()
+    err_plain = np.abs(without - ideal)[:, seen].mean()
+    assert err_remap < 0.03 and err_plain > 2.5 * err_remap, (err_remap, err_plain)
+    # a frame of another resolution than the calibrated one is refused, naming both sizes
+    odo = Odometer.from_dir(model_dir, threads=1, camera=real)
+    with pytest.raises(CameraMismatchError, match="200x120"):
+        odo.step(train_seq.load_rgb(0), train_seq.imu[:60], timestamp=0.0, depth=train_seq.load_depth(0))
+
+
+def test_camera_needs_a_manifest_camera(tmp_path):
+    from runtime_streams import exported_tiny
+
+    _, old_dir = exported_tiny(tmp_path, name="no_camera")  # no rig meta: no virtual camera recorded
+    with pytest.raises(CameraMismatchError, match="re-export"):
+        Odometer.from_dir(old_dir, threads=1, camera=CameraModel(64, 32, 50, 50, 31.5, 15.5))
+
+
+def test_rig_extrinsics_and_clock_offset(model_dir, train_seq):
+    from dbvio_runtime.geometry import se3_from_rt, so3_exp
+
+    T_other = se3_from_rt(so3_exp([0.3, -0.2, 0.1]) @ train_seq.T_bc[:3, :3], [0.0, 0.1, 0.2])
+    block = train_seq.imu[:40]
+    a = Odometer.from_dir(model_dir, threads=1)
+    b = Odometer.from_dir(model_dir, threads=1, T_body_cam=T_other, time_offset_s=0.25)
+    ra = a.step(train_seq.load_rgb(0), block, timestamp=0.1, depth=train_seq.load_depth(0))
+    rb = b.step(train_seq.load_rgb(0), block, timestamp=0.1, depth=train_seq.load_depth(0))
+    g = gravity_alignment(block[:, 4:7])
+    np.testing.assert_allclose(ra.attitude, g @ train_seq.T_bc[:3, :3], atol=1e-12)  # the manifest's rig
+    np.testing.assert_allclose(rb.attitude, g @ T_other[:3, :3], atol=1e-12)  # the given rig
+    assert rb.timestamp == pytest.approx(0.35)  # camera time + offset = IMU clock
+    with pytest.raises(InputError, match="orthonormal"):
+        Odometer.from_dir(model_dir, threads=1, T_body_cam=np.diag([1.0, 2.0, 1.0, 1.0]))
+    with pytest.raises(InputError, match="time_offset_s"):
+        Odometer.from_dir(model_dir, threads=1, time_offset_s=float("nan"))
+
+
+def test_decimation_factor():
+    t20 = np.arange(50) * 0.05
+    assert decimation_factor(t20, 0.1) == 2
+    assert decimation_factor(np.arange(50) * 0.1, 0.1) == 1
+    assert decimation_factor(t20, None) == 1
+    with pytest.raises(FrameRateError, match="training interval"):
+        decimation_factor(np.arange(50) * 0.2, 0.1)  # slower than training: cannot be matched
+    with pytest.raises(FrameRateError):
+        decimation_factor(np.arange(50) / 15.0, 0.1)  # 15 Hz for a 10 Hz model: no whole factor
+
+
+def test_parse_depth_mode():
+    assert parse_depth_mode("stereo") == ("stereo", None, None)
+    assert parse_depth_mode("onnx:/m/d.onnx") == ("onnx", "/m/d.onnx", "depth_anything_v2")
+    assert parse_depth_mode("onnx:/m/d.onnx:metric3d") == ("onnx", "/m/d.onnx", "metric3d")
+    assert parse_depth_mode("onnx:C:/m/d.onnx") == ("onnx", "C:/m/d.onnx", "depth_anything_v2")
+    with pytest.raises(DbvioRuntimeError, match="given, stereo or onnx"):
+        parse_depth_mode("lidar")
+
+
+# ---------------------------------------------------------------------- dbvio-run on sequences
+def _write(seq, path, drop=()):
+    import shutil
+
+    write_euroc(seq, path)
+    for d in drop:
+        shutil.rmtree(path / "mav0" / d)
+    return path
+
+
+def test_dbvio_run_rate_matching_equals_the_training_rate_run(model_dir, tmp_path):
+    """A 20 Hz camera (same motion, same 100 Hz IMU) run with every 2nd frame gives exactly the
+    10 Hz sequence's trajectory; with --keep-rate it does not."""
+    s10 = make_sequence("car", seconds=1.5, height=64, width=128, seed=8)
+    s20 = make_sequence("car", seconds=1.5, height=64, width=128, seed=8, frame_rate_hz=20.0, imu_per_frame=5)
+    np.testing.assert_array_equal(s10.imu, s20.imu)
+    d10, d20 = _write(s10, tmp_path / "s10"), _write(s20, tmp_path / "s20")
+    t10, P10 = run_sequence(model_dir, d10, threads=1, quiet=True).trajectory
+    t20, P20 = run_sequence(model_dir, d20, threads=1, quiet=True).trajectory
+    np.testing.assert_allclose(t20, t10, atol=1e-9)
+    np.testing.assert_allclose(P20, P10, atol=1e-6)
+    t_all, _ = run_sequence(model_dir, d20, threads=1, quiet=True, match_rate=False).trajectory
+    assert len(t_all) == len(s20)
+    s5 = make_sequence("car", seconds=1.5, height=64, width=128, seed=8, frame_rate_hz=5.0, imu_per_frame=20)
+    with pytest.raises(FrameRateError):
+        run_sequence(model_dir, _write(s5, tmp_path / "s5"), threads=1, quiet=True)
+
+
+def test_dbvio_run_uses_the_sequences_own_rig(model_dir, tmp_path):
+    """A sequence from the MAV rig (other T_body_cam) runs with its sensor.yaml extrinsics."""
+    mav = make_sequence("mav", seconds=0.6, height=64, width=128, seed=2, frame_rate_hz=10.0, imu_per_frame=20)
+    assert not np.allclose(mav.T_bc, Odometer.from_dir(model_dir, threads=1).T_body_cam)
+    odo = run_sequence(model_dir, _write(mav, tmp_path / "mav"), threads=1, quiet=True)
+    np.testing.assert_allclose(odo.T_body_cam, mav.T_bc, atol=1e-9)
+    assert odo.camera == mav.camera  # remapped (here: the identity, same camera as training)
+
+
+def test_dbvio_run_depth_modes_and_stereo_end_to_end(model_dir, tmp_path, capsys):
+    seq = make_sequence("car", seconds=1.0, height=64, width=128, seed=4, stereo_baseline_m=0.54)
+    stereo_dir = _write(seq, tmp_path / "st", drop=("depth0",))
+    out = tmp_path / "traj.txt"
+    # default with cam1 and no depth0: stereo
+    assert run_main([str(model_dir), str(stereo_dir), "--out", str(out), "--quiet", "--threads", "1"]) == 0
+    t, P = read_tum(out)
+    assert len(t) == len(seq) and np.all(np.isfinite(P))
+    auto = P
+    assert run_main([str(model_dir), str(stereo_dir), "--out", str(out), "--quiet", "--depth", "stereo"]) == 0
+    np.testing.assert_allclose(read_tum(out)[1], auto, atol=1e-9)
+    # stereo depth differs from rendered depth, so the trajectory does too (depth reaches the network)
+    full_dir = _write(seq, tmp_path / "full")
+    run_main([str(model_dir), str(full_dir), "--out", str(out), "--quiet", "--depth", "given"])
+    given = read_tum(out)[1]
+    assert np.abs(given - auto).max() > 1e-6
+    # errors name the options
+    mono_dir = _write(seq, tmp_path / "mono", drop=("depth0", "cam1"))
+    assert run_main([str(model_dir), str(mono_dir), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "--depth onnx:PATH" in err and "depth0" in err and "cam1" in err
+    assert run_main([str(model_dir), str(stereo_dir), "--out", str(out), "--quiet", "--depth", "given"]) == 2
+    assert "no mav0/depth0" in capsys.readouterr().err
+    (stereo_dir / "mav0" / "cam1" / "sensor.yaml").unlink()
+    assert run_main([str(model_dir), str(stereo_dir), "--out", str(out), "--quiet", "--depth", "stereo"]) == 2
+    assert "calibration" in capsys.readouterr().err
+
+
+def _camchain_for(seq, shift_s: float) -> str:
+    """A Kalibr camchain-imucam.yaml describing the synthetic rig (T_cam_imu = inv(T_bc))."""
+    from dbvio_runtime.geometry import se3_inverse
+
+    cam = seq.camera
+
+    def mat(T):
+        return "".join("  - [" + ", ".join(f"{v:.15g}" for v in row) + "]\n" for row in T)
+
+    text = ("cam0:\n  T_cam_imu:\n" + mat(se3_inverse(seq.T_bc)) + "  camera_model: pinhole\n"
+            f"  intrinsics: [{cam.fx}, {cam.fy}, {cam.cx}, {cam.cy}]\n  distortion_model: radtan\n"
+            "  distortion_coeffs: [0.0, 0.0, 0.0, 0.0]\n"
+            f"  resolution: [{cam.width}, {cam.height}]\n  timeshift_cam_imu: {shift_s}\n")
+    if seq.T_right_left is not None:
+        text += ("cam1:\n  T_cn_cnm1:\n" + mat(seq.T_right_left) + "  camera_model: pinhole\n"
+                 f"  intrinsics: [{cam.fx}, {cam.fy}, {cam.cx}, {cam.cy}]\n  distortion_model: none\n"
+                 f"  resolution: [{cam.width}, {cam.height}]\n")
+    return text
+
+
+def test_dbvio_run_camchain_time_shift(model_dir, tmp_path):
+    """Camera timestamps written 30 ms early (camera clock behind the IMU's) with Kalibr's
+    timeshift_cam_imu = +0.03 give the trajectory of the synchronised sequence, in the IMU clock."""
+    seq = make_sequence("car", seconds=1.0, height=64, width=128, seed=6, stereo_baseline_m=0.5)
+    ref_dir = _write(seq, tmp_path / "ref")
+    t_ref, P_ref = run_sequence(model_dir, ref_dir, threads=1, quiet=True).trajectory
+    shifted = _write(seq, tmp_path / "shifted")
+    for cam in ("cam0", "cam1", "depth0"):
+        csv = shifted / "mav0" / cam / "data.csv"
+        lines = csv.read_text().splitlines()
+        rows = [f"{int(r.split(',')[0]) - 30_000_000},{r.split(',')[1]}" for r in lines[1:]]
+        csv.write_text("\n".join([lines[0], *rows]) + "\n")
+    chain = tmp_path / "camchain-imucam.yaml"
+    chain.write_text(_camchain_for(seq, 0.03))
+    odo = run_sequence(model_dir, shifted, threads=1, quiet=True, camchain=chain)
+    t, P = odo.trajectory
+    np.testing.assert_allclose(t, t_ref, atol=1e-6)
+    np.testing.assert_allclose(P, P_ref, atol=1e-5)
+    np.testing.assert_allclose(odo.T_body_cam, seq.T_bc, atol=1e-9)
+    # without the shift the frames sit 30 ms off their IMU (the first, at -30 ms, before it starts)
+    t_no, P_no = run_sequence(model_dir, shifted, threads=1, quiet=True).trajectory
+    np.testing.assert_allclose(t_no, t_ref[1:] - 0.03, atol=1e-6)
+    # the camchain's stereo pair serves --depth stereo too
+    assert euroc_rig(ref_dir).right is not None
+    odo = run_sequence(model_dir, shifted, threads=1, quiet=True, camchain=chain, depth="stereo")
+    assert len(odo.trajectory[0]) == len(seq)
