@@ -63,6 +63,19 @@ class TensorSpec:
 
 
 @dataclass(frozen=True)
+class GraphVariant:
+    """Another file computing the same graph (same inputs and outputs), e.g. int8 convolutions
+    lowered to integer GEMMs; which one runs is chosen on the machine (:mod:`dbvio_runtime.selection`)."""
+
+    name: str
+    file: str
+    sha256: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "file": self.file, "sha256": self.sha256}
+
+
+@dataclass(frozen=True)
 class GraphSpec:
     """One ONNX graph of the model folder."""
 
@@ -74,9 +87,21 @@ class GraphSpec:
     outputs: tuple[TensorSpec, ...]
     precision: str = "fp32"
     exporter: str = ""
+    #: alternative files of this graph (``file`` is the portable default)
+    variants: tuple[GraphVariant, ...] = ()
+
+    def variant(self, name: str) -> "GraphSpec":
+        """This graph as variant ``name`` ("default": itself): same I/O, that file and sha256."""
+        if name == "default":
+            return self
+        for v in self.variants:
+            if v.name == name:
+                return GraphSpec(self.name, v.file, v.sha256, self.opset, self.inputs, self.outputs,
+                                 self.precision, self.exporter)
+        raise ManifestError(f"graph {self.name!r} has no variant {name!r} (has: {[v.name for v in self.variants]})")
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        d = {
             "name": self.name,
             "file": self.file,
             "sha256": self.sha256,
@@ -86,6 +111,9 @@ class GraphSpec:
             "inputs": [t.to_dict() for t in self.inputs],
             "outputs": [t.to_dict() for t in self.outputs],
         }
+        if self.variants:
+            d["variants"] = [v.to_dict() for v in self.variants]
+        return d
 
 
 @dataclass(frozen=True)
@@ -172,9 +200,11 @@ class Manifest:
         return path
 
     def verify_files(self) -> None:
-        """Check every graph's path and sha256 (no session is built)."""
+        """Check every graph's (and graph variant's) path and sha256 (no session is built)."""
         for g in self.graphs:
             self.verified_path(g)
+            for v in g.variants:
+                self.verified_path(g.variant(v.name))
 
     # ------------------------------------------------------------------ load
     @classmethod
@@ -275,6 +305,13 @@ def safe_path(root: Path, rel: str, graph_name: str) -> Path:
     return full
 
 
+def _sha256_field(d: Any, where: str) -> str:
+    sha = _req(d, "sha256", str, where)
+    if len(sha) != 64 or any(c not in "0123456789abcdef" for c in sha):
+        raise ManifestError(f"manifest: {where}.sha256 must be 64 lowercase hex digits")
+    return sha
+
+
 def parse_manifest(doc: Any, root: Path) -> Manifest:
     """Validate a decoded manifest document (no file access beyond path checks done later)."""
     if not isinstance(doc, dict):
@@ -296,9 +333,14 @@ def parse_manifest(doc: Any, root: Path) -> Manifest:
         where = f"graphs[{i}]"
         name = _req(g, "name", str, where)
         where = f"graph {name!r}"
-        sha = _req(g, "sha256", str, where)
-        if len(sha) != 64 or any(c not in "0123456789abcdef" for c in sha):
-            raise ManifestError(f"manifest: {where}.sha256 must be 64 lowercase hex digits")
+        sha = _sha256_field(g, where)
+        variants = []
+        for j, v in enumerate(g.get("variants", [])):
+            vw = f"{where}.variants[{j}]"
+            vname = _req(v, "name", str, vw)
+            if vname == "default" or vname in {x.name for x in variants}:
+                raise ManifestError(f"manifest: {vw}.name {vname!r} is reserved or repeated")
+            variants.append(GraphVariant(vname, _req(v, "file", str, vw), _sha256_field(v, vw)))
         graphs.append(GraphSpec(
             name=name,
             file=_req(g, "file", str, where),
@@ -308,6 +350,7 @@ def parse_manifest(doc: Any, root: Path) -> Manifest:
             outputs=tuple(_tensor(t, f"{where}.outputs[{j}]") for j, t in enumerate(_req(g, "outputs", list, where))),
             precision=str(g.get("precision", "fp32")),
             exporter=str(g.get("exporter", "")),
+            variants=tuple(variants),
         ))
     if not graphs:
         raise ManifestError("manifest: graphs is empty")

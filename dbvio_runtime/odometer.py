@@ -88,15 +88,21 @@ __all__ = ["CONV_GRAPHS", "Odometer", "OdometerOptions", "OdometerState", "StepR
            "load_sessions"]
 
 
-def load_sessions(manifest: Manifest, opts: "OdometerOptions") -> dict[str, Any]:
-    """One sha256-verified, I/O-checked session per graph, with the options' thread policy."""
-    from .sessions import open_graph
+def load_sessions(manifest: Manifest, opts: "OdometerOptions", choices: dict[str, Any] | None = None) -> dict[str, Any]:
+    """One sha256-verified, I/O-checked session per graph, with the options' thread policy.
+
+    Each conv graph runs the fastest backend / variant measured on this machine
+    (:func:`dbvio_runtime.selection.open_chosen`); ``choices``, if given, receives what was chosen.
+    """
+    from .selection import open_chosen
 
     plan = thread_plan(graph_levels(manifest), opts.threads, opts.small_graph_threads, opts.parallel)
-    cache = opts.resolved_graph_cache()
-    return {g.name: open_graph(manifest, g, providers=opts.providers, threads=plan[g.name], spin=opts.spin,
-                               arena=opts.memory_arena, cache_dir=cache)
-            for g in manifest.graphs}
+    sessions = {}
+    for g in manifest.graphs:
+        sessions[g.name], choice = open_chosen(manifest, g, plan[g.name], opts)
+        if choices is not None:
+            choices[g.name] = choice
+    return sessions
 
 
 @dataclass(frozen=True)
@@ -124,6 +130,13 @@ class OdometerOptions:
     graph_cache: str | Path | None = "auto"
     #: onnxruntime execution providers (None: CPU)
     providers: tuple[str, ...] | None = None
+    #: which library runs the conv graphs: "auto" (onnxruntime, and OpenVINO when installed --
+    #: ``pip install dbvio-runtime[openvino]`` -- measured on this machine at first load and
+    #: cached, see dbvio_runtime.selection), "onnxruntime" or "openvino" (every graph)
+    backend: str = "auto"
+    #: int8 graphs whose convolutions were lowered to integer GEMMs also carry their QLinearConv
+    #: form: "auto" (measured per machine), "conv_gemm" or "qlinearconv" forces one
+    int8_conv: str = "auto"
     #: the largest frame interval accepted (s); longer gaps raise TimestampError
     max_gap_s: float = 1.0
     #: how far (s) the IMU may miss the frame interval's ends and still be served
@@ -174,6 +187,12 @@ class OdometerOptions:
 
         if self.memory_arena not in ARENA_MODES:
             raise InputError(f"OdometerOptions.memory_arena must be one of {ARENA_MODES}, got {self.memory_arena!r}")
+        from .selection import BACKEND_CHOICES, INT8_CONV_CHOICES
+
+        if self.backend not in BACKEND_CHOICES:
+            raise InputError(f"OdometerOptions.backend must be one of {BACKEND_CHOICES}, got {self.backend!r}")
+        if self.int8_conv not in INT8_CONV_CHOICES:
+            raise InputError(f"OdometerOptions.int8_conv must be one of {INT8_CONV_CHOICES}, got {self.int8_conv!r}")
         if not isinstance(self.graph_cache, (str, Path, type(None))):
             raise InputError(f"OdometerOptions.graph_cache must be a folder, 'auto' or None, got {self.graph_cache!r}")
         for name in ("threads", "small_graph_threads"):
@@ -270,6 +289,8 @@ class Odometer:
         self.manifest = manifest
         self.options = options or OdometerOptions()
         self._sessions = sessions
+        #: how each graph runs here (backend, variant, trial timings; see dbvio_runtime.selection)
+        self.graph_choices: dict[str, dict[str, Any]] = {}
         self.depth_source = depth_source
         self._k1 = manifest.imu_samples
         self._h, self._w = manifest.input_height, manifest.input_width
@@ -307,7 +328,11 @@ class Odometer:
             opts = replace(opts, providers=tuple(providers) if providers is not None else opts.providers,
                            threads=threads if threads is not None else opts.threads)
         manifest = Manifest.load(model_dir, verify=False)
-        return cls(manifest, load_sessions(manifest, opts), opts, depth_source, camera, T_body_cam, time_offset_s)
+        choices: dict[str, Any] = {}
+        odo = cls(manifest, load_sessions(manifest, opts, choices), opts, depth_source, camera, T_body_cam,
+                  time_offset_s)
+        odo.graph_choices = {k: c.to_dict() for k, c in choices.items()}
+        return odo
 
     @property
     def initialised(self) -> bool:

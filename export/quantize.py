@@ -11,7 +11,10 @@ folder (own ``manifest.json``, ``precision: "int8"``) that ``Odometer.from_dir``
 * with ``conv_gemm=True`` (the default) the large ones among those convolutions are then
   lowered to im2col + integer GEMM (:mod:`export.conv_gemm`): the same quantised arithmetic
   on onnxruntime's QGEMM kernel, which uses AMX where the CPU has it (paper-size encoders
-  33.6 -> 24.1 ms on one core here).  The manifest lists the lowered convolutions;
+  33.6 -> 24.1 ms on one core on an AMX CPU) but was slower than ``QLinearConv`` on an AVX-512
+  CPU without VNNI.  So a lowered graph keeps its all-QDQ-``Conv`` form as the manifest variant
+  :data:`QLINEARCONV_VARIANT`, and the runtime measures both on the machine it runs on.  The
+  manifest lists the lowered convolutions;
 * with ``dynamic=True`` (the default) the matrix products of the remaining graphs -- the
   fusion's final projection (67 MB of fp32 weights in the paper config), the inertial
   encoders and the LSTM/CMF/head weights of the decoder branches -- get int8 weights and
@@ -39,10 +42,13 @@ from typing import Any
 
 import numpy as np
 
-from dbvio_runtime.manifest import MANIFEST_NAME, Manifest
+from dbvio_runtime.manifest import MANIFEST_NAME, Manifest, sha256_file
 from dbvio_runtime.preprocess import DepthNormalisation, preprocess_depth, preprocess_rgb
 
 QUANTISED = ("rgb_encoder", "depth_encoder", "visual_fusion")
+#: manifest variant name of a lowered graph's all-QDQ-``Conv`` form (its ``file`` is the lowered one);
+#: the runtime measures both on the machine (:mod:`dbvio_runtime.selection`)
+QLINEARCONV_VARIANT = "qlinearconv"
 
 #: Weights use 7 bits ([-64, 64]) so that no x86 int8 kernel can saturate.  Without VNNI
 #: (SSE4.1/AVX2/AVX-512BW), onnxruntime's u8 x s8 kernels multiply with ``pmaddubsw``, which
@@ -188,6 +194,7 @@ def export_int8(fp32_dir: str | Path, doc: dict[str, Any], calibration: Iterable
             dst = out / f"{g.name}_int8.onnx"
             pre = Path(tmp) / f"{g.name}_pre.onnx"
             quantisation: dict[str, Any] = {}
+            variants: list[dict[str, str]] = []
             if g.name in QUANTISED:
                 static = Path(tmp) / f"{g.name}_static.onnx"
                 quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
@@ -199,16 +206,25 @@ def export_int8(fp32_dir: str | Path, doc: dict[str, Any], calibration: Iterable
                                           "per_channel": True, "weights": "int8", "weight_range": list(w_range),
                                           "activations": "uint8",
                                           "calibration": "MinMax", "calibration_batches": len(batches)}
+                qdq = Path(tmp) / f"{g.name}_qdq.onnx"
+                shutil.copyfile(static, qdq)
                 lowered = _lower_convs(static) if conv_gemm else []
                 if lowered:
                     from export.conv_gemm import METHOD, MIN_IN_CHANNELS, MIN_MACS
 
                     quantisation["conv_gemm"] = {"method": METHOD, "convs": lowered,
-                                                 "min_in_channels": MIN_IN_CHANNELS, "min_macs": MIN_MACS}
+                                                 "min_in_channels": MIN_IN_CHANNELS, "min_macs": MIN_MACS,
+                                                 "variant": QLINEARCONV_VARIANT}
                 if not (dynamic and _dynamic_matmuls(static, dst, reduce_range)):
                     shutil.copyfile(static, dst)
                 elif dynamic:
                     quantisation["dynamic"] = dict(dynamic_entry)
+                if lowered:  # the same graph with every conv a QDQ Conv, as a variant chosen per machine
+                    alt = out / f"{g.name}_int8_{QLINEARCONV_VARIANT}.onnx"
+                    if not (dynamic and _dynamic_matmuls(qdq, alt, reduce_range)):
+                        shutil.copyfile(qdq, alt)
+                    variants.append({"name": QLINEARCONV_VARIANT, "file": alt.relative_to(out).as_posix(),
+                                     "sha256": sha256_file(alt)})
             elif dynamic:
                 quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
                 if _dynamic_matmuls(pre, dst, reduce_range):
@@ -219,6 +235,8 @@ def export_int8(fp32_dir: str | Path, doc: dict[str, Any], calibration: Iterable
             entry = _graph_entry(g.name, dst, out, old.get("exporter", ""), precision="int8" if quantisation else "fp32")
             if quantisation:
                 entry["quantisation"] = quantisation
+            if variants:
+                entry["variants"] = variants
             graphs.append(entry)
     new_doc["graphs"] = graphs
     new_doc["fp32_model_id"] = doc.get("model_id")

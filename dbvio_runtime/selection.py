@@ -1,0 +1,221 @@
+"""How each graph runs on this machine: which backend, which file variant -- measured once, cached.
+
+Why measure: no single kernel wins everywhere.  On a 2-core AMX CPU the int8 convolutions
+lowered to integer GEMMs ran 1.3-2.5x faster than onnxruntime's ``QLinearConv``; on a 2-core
+AVX-512 CPU without VNNI the same lowering was slower (252.8 vs 209.2 ms per paper-size step),
+and OpenVINO beat onnxruntime on some of those graphs and lost on others depending on the
+thread count.  So for the graphs that carry the step's FLOPs (:data:`~dbvio_runtime.schedule.CONV_GRAPHS`)
+the odometer builds every candidate -- (backend, variant) pairs the options allow and the
+machine has -- times each with the thread count it will run at, keeps the fastest and drops
+the rest.  The small graphs (inertial encoders, decoder branches) are latency-bound and stay on
+onnxruntime's default file.
+
+The decision is cached beside the optimised graphs (``<cache>/choices/choice-<graph>-<key>.json``),
+keyed by the graph's and its variants' sha256, the CPU signature, the library versions and the
+thread count, so a second start on the same machine builds only the chosen session.  A
+candidate a backend cannot run (OpenVINO and onnxruntime's contrib ops) is skipped and
+recorded as such.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+import time
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .cpu import cpu_signature
+from .errors import ManifestError
+from .manifest import BATCH_DIM, GraphSpec, Manifest
+from .schedule import CONV_GRAPHS
+
+BACKENDS = ("onnxruntime", "openvino")
+#: ``OdometerOptions.backend``: "auto" = measure every installed backend on the conv graphs
+BACKEND_CHOICES = ("auto", *BACKENDS)
+#: ``OdometerOptions.int8_conv``: which form of a lowered int8 graph runs ("auto" = measured)
+INT8_CONV_CHOICES = ("auto", "conv_gemm", "qlinearconv")
+#: timed runs per candidate (after two warm-up runs); the median decides
+TRIAL_RUNS = 5
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One way to run a graph: a backend and a manifest variant ("default" = the graph's own file)."""
+
+    backend: str
+    variant: str = "default"
+
+    @property
+    def label(self) -> str:
+        return self.backend if self.variant == "default" else f"{self.backend}:{self.variant}"
+
+
+def _variant_for(spec: GraphSpec, int8_conv: str) -> list[str]:
+    """The variants of ``spec`` that ``int8_conv`` allows ("default" is the lowered form where one exists)."""
+    names = ["default", *(v.name for v in spec.variants)]
+    if int8_conv == "auto" or len(names) == 1:
+        return names
+    if int8_conv == "qlinearconv":
+        return ["qlinearconv"] if "qlinearconv" in names else ["default"]
+    return ["default"]  # conv_gemm: the graph's own (lowered) file
+
+
+def openvino_available() -> bool:
+    from .openvino_backend import available
+
+    return available()
+
+
+def candidates(spec: GraphSpec, backend: str = "auto", int8_conv: str = "auto") -> list[Candidate]:
+    """Every (backend, variant) worth trying for ``spec`` under these options, in preference order."""
+    if backend not in BACKEND_CHOICES:
+        raise ManifestError(f"backend must be one of {BACKEND_CHOICES}, got {backend!r}")
+    if int8_conv not in INT8_CONV_CHOICES:
+        raise ManifestError(f"int8_conv must be one of {INT8_CONV_CHOICES}, got {int8_conv!r}")
+    variants = _variant_for(spec, int8_conv)
+    if backend != "auto":
+        backends = [backend]
+    elif spec.name in CONV_GRAPHS and openvino_available():
+        backends = list(BACKENDS)
+    else:
+        backends = ["onnxruntime"]
+    if spec.name not in CONV_GRAPHS and backend == "auto":
+        variants = variants[:1]
+    return [Candidate(b, v) for b in backends for v in variants]
+
+
+def open_candidate(manifest: Manifest, spec: GraphSpec, cand: Candidate, threads: int | None, opts: Any) -> Any:
+    """A checked session of ``spec`` as ``cand`` (sha256 verified first, as every session)."""
+    target = spec.variant(cand.variant)
+    if cand.backend == "openvino":
+        from .openvino_backend import open_openvino_graph
+
+        return open_openvino_graph(manifest, target, threads=threads)
+    from .sessions import open_graph
+
+    return open_graph(manifest, target, providers=opts.providers, threads=threads, spin=opts.spin,
+                      arena=opts.memory_arena, cache_dir=opts.resolved_graph_cache())
+
+
+def trial_inputs(spec: GraphSpec, seed: int = 0) -> dict[str, np.ndarray]:
+    """Batch-1 random inputs of the graph's shapes (timing only: kernels do not depend on values)."""
+    rng = np.random.default_rng(seed)
+    return {t.name: rng.standard_normal([1 if d == BATCH_DIM else int(d) for d in t.shape]).astype(np.float32)
+            for t in spec.inputs}
+
+
+def time_session(session: Any, feeds: dict[str, np.ndarray], runs: int = TRIAL_RUNS) -> float:
+    """Median wall time (ms) of ``runs`` runs after two warm-up runs."""
+    for _ in range(2):
+        session.run(feeds)
+    times = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        session.run(feeds)
+        times.append((time.perf_counter() - t) * 1e3)
+    return float(np.median(times))
+
+
+def _versions() -> dict[str, str]:
+    import onnxruntime
+
+    out = {"onnxruntime": onnxruntime.__version__}
+    if openvino_available():
+        import openvino
+
+        out["openvino"] = openvino.__version__
+    return out
+
+
+def choice_key(spec: GraphSpec, cands: Sequence[Candidate], threads: int | None) -> str:
+    doc = {"graph": spec.name, "sha256": spec.sha256, "variants": [v.to_dict() for v in spec.variants],
+           "candidates": [c.label for c in cands], "threads": threads, "cpu": cpu_signature(), **_versions()}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
+class ChoiceCache:
+    """``<root>/choice-<graph>-<key>.json``: the measured choice of one graph on this machine (atomic writes)."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+
+    def _file(self, spec: GraphSpec, key: str) -> Path:
+        return self.root / f"choice-{spec.name}-{key[:24]}.json"
+
+    def lookup(self, spec: GraphSpec, key: str, cands: Sequence[Candidate]) -> Candidate | None:
+        try:
+            doc = json.loads(self._file(spec, key).read_text(encoding="utf-8"))
+            chosen = Candidate(doc["backend"], doc["variant"])
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+        return chosen if doc.get("key") == key and chosen in cands else None
+
+    def store(self, spec: GraphSpec, key: str, chosen: Candidate, record: dict[str, Any]) -> None:
+        self.root.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".choice-{spec.name}-", suffix=".json", dir=self.root)
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            json.dump({"key": key, "backend": chosen.backend, "variant": chosen.variant, **record}, f, indent=1)
+        os.replace(tmp, self._file(spec, key))
+
+
+@dataclass(frozen=True)
+class Choice:
+    """What was chosen for one graph, and why (``timings_ms``: measured now; empty when cached)."""
+
+    graph: str
+    chosen: Candidate
+    timings_ms: dict[str, float]
+    skipped: dict[str, str]
+    cached: bool
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"graph": self.graph, "backend": self.chosen.backend, "variant": self.chosen.variant,
+                "timings_ms": self.timings_ms, "skipped": self.skipped, "cached": self.cached}
+
+
+def open_chosen(manifest: Manifest, spec: GraphSpec, threads: int | None, opts: Any) -> tuple[Any, Choice]:
+    """The fastest allowed way to run ``spec`` here: ``(session, Choice)`` (see the module docstring)."""
+    cands = candidates(spec, opts.backend, opts.int8_conv)
+    if len(cands) == 1:
+        return open_candidate(manifest, spec, cands[0], threads, opts), Choice(spec.name, cands[0], {}, {}, False)
+    cache_dir = opts.resolved_graph_cache()
+    cache = ChoiceCache(Path(cache_dir) / "choices") if cache_dir is not None else None
+    key = choice_key(spec, cands, threads)
+    hit = cache.lookup(spec, key, cands) if cache else None
+    if hit is not None:
+        return open_candidate(manifest, spec, hit, threads, opts), Choice(spec.name, hit, {}, {}, True)
+    from .openvino_backend import OpenVinoUnsupportedGraphError
+
+    feeds = trial_inputs(spec)
+    best: tuple[float, Candidate, Any] | None = None
+    timings: dict[str, float] = {}
+    skipped: dict[str, str] = {}
+    for cand in cands:
+        try:
+            session = open_candidate(manifest, spec, cand, threads, opts)
+        except OpenVinoUnsupportedGraphError as e:
+            skipped[cand.label] = str(e)[:300]
+            continue
+        ms = time_session(session, feeds)
+        timings[cand.label] = ms
+        if best is None or ms < best[0]:
+            best = (ms, cand, session)
+        del session
+    if best is None:
+        raise ManifestError(f"graph {spec.name!r}: no candidate could run it ({skipped})")
+    choice = Choice(spec.name, best[1], timings, skipped, False)
+    if cache is not None:
+        try:
+            cache.store(spec, key, best[1], {"timings_ms": timings, "skipped": skipped, "threads": threads})
+        except OSError as e:
+            warnings.warn(f"dbvio_runtime: cannot record the choice for {spec.name!r} in {str(cache_dir)!r} ({e}); "
+                          "it will be measured again at the next load", RuntimeWarning, stacklevel=2)
+    return best[2], choice

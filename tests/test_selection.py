@@ -1,0 +1,111 @@
+"""Per-machine choice of backend and int8 conv form: measured at first load, cached, forcible, verified."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from dbvio_runtime import Manifest, Odometer, OdometerOptions  # noqa: E402
+from dbvio_runtime.errors import InputError, ManifestError, ModelIntegrityError  # noqa: E402
+from dbvio_runtime.selection import Candidate, candidates, openvino_available  # noqa: E402
+from runtime_streams import make_stream, run_odometer  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def lowered_int8(full, tmp_path_factory):
+    """The tiny model's int8 folder with its conv layers lowered (thresholds off: its layers are tiny)."""
+    import export.conv_gemm as cg
+    from export.quantize import export_int8
+
+    _, root = full
+    old = cg.MIN_MACS
+    cg.MIN_MACS = 0
+    try:
+        return export_int8(root, json.loads((root / "manifest.json").read_text()),
+                           dest=tmp_path_factory.mktemp("sel") / "int8")
+    finally:
+        cg.MIN_MACS = old
+
+
+def _opts(tmp_path, **kw):
+    return OdometerOptions(threads=1, graph_cache=str(tmp_path / "cache"), **kw)
+
+
+def test_a_lowered_graph_carries_its_qlinearconv_form_as_a_verified_variant(lowered_int8):
+    import onnx
+
+    m = Manifest.load(lowered_int8)
+    rgb = m.graph("rgb_encoder")
+    assert [v.name for v in rgb.variants] == ["qlinearconv"]
+    m.verify_files()  # the variant's sha256 is checked like every graph's
+    ops = {n: {x.op_type for x in onnx.load(str(m.graph_path(rgb.variant(n)))).graph.node}
+           for n in ("default", "qlinearconv")}
+    assert "MatMulIntegerToFloat" in ops["default"] and "MatMulIntegerToFloat" not in ops["qlinearconv"]
+    assert rgb.variant("qlinearconv").inputs == rgb.inputs and rgb.variant("qlinearconv").outputs == rgb.outputs
+    with pytest.raises(ManifestError, match="no variant"):
+        rgb.variant("fp16")
+    # candidates: both forms on onnxruntime (+ OpenVINO when installed); small graphs: one
+    labels = [c.label for c in candidates(rgb)]
+    assert labels[:2] == ["onnxruntime", "onnxruntime:qlinearconv"]
+    assert ("openvino" in labels) == openvino_available()
+    assert candidates(m.graph("branch_rot")) == [Candidate("onnxruntime")]
+    assert candidates(rgb, "onnxruntime", "qlinearconv") == [Candidate("onnxruntime", "qlinearconv")]
+    assert candidates(rgb, "onnxruntime", "conv_gemm") == [Candidate("onnxruntime")]
+
+
+def test_first_load_measures_then_the_cache_decides(lowered_int8, tmp_path):
+    odo = Odometer.from_dir(lowered_int8, options=_opts(tmp_path, backend="onnxruntime"))
+    first = odo.graph_choices["rgb_encoder"]
+    assert not first["cached"] and set(first["timings_ms"]) == {"onnxruntime", "onnxruntime:qlinearconv"}
+    assert all(v > 0 for v in first["timings_ms"].values())
+    best = min(first["timings_ms"], key=first["timings_ms"].get)
+    assert Candidate(first["backend"], first["variant"]).label == best  # the fastest measured is kept
+    again = Odometer.from_dir(lowered_int8, options=_opts(tmp_path, backend="onnxruntime"))
+    second = again.graph_choices["rgb_encoder"]
+    assert second["cached"] and (second["backend"], second["variant"]) == (first["backend"], first["variant"])
+    # a damaged record is ignored and measured again, never trusted
+    for f in (tmp_path / "cache" / "choices").glob("choice-rgb_encoder-*.json"):
+        f.write_text("{not json")
+    assert not Odometer.from_dir(lowered_int8, options=_opts(tmp_path, backend="onnxruntime")).graph_choices[
+        "rgb_encoder"]["cached"]
+
+
+def test_forced_forms_give_the_same_poses(lowered_int8, tmp_path):
+    stream = make_stream(6, seed=8)
+    poses = {}
+    for form in ("conv_gemm", "qlinearconv"):
+        odo = Odometer.from_dir(lowered_int8, options=_opts(tmp_path, backend="onnxruntime", int8_conv=form))
+        assert odo.graph_choices["rgb_encoder"]["variant"] == ("default" if form == "conv_gemm" else "qlinearconv")
+        poses[form] = np.array([r.pose for r in run_odometer(odo, stream, np.eye(3))])
+    # the same quantised arithmetic (tests/test_conv_gemm.py): equal up to rare rounding flips
+    assert np.abs(poses["conv_gemm"] - poses["qlinearconv"]).max() <= 1e-4
+
+
+def test_bad_options_and_a_tampered_variant_are_refused(lowered_int8, tmp_path):
+    with pytest.raises(InputError, match="backend"):
+        OdometerOptions(backend="tensorrt")
+    with pytest.raises(InputError, match="int8_conv"):
+        OdometerOptions(int8_conv="fp16")
+    bad = tmp_path / "bad"
+    shutil.copytree(lowered_int8, bad)
+    alt = next(bad.glob("rgb_encoder_int8_qlinearconv.onnx"))
+    alt.write_bytes(alt.read_bytes() + b"\0")
+    with pytest.raises(ModelIntegrityError, match="sha256"):
+        Odometer.from_dir(bad, options=_opts(tmp_path, backend="onnxruntime", int8_conv="qlinearconv"))
+
+
+@pytest.mark.skipif(not openvino_available(), reason="openvino not installed (pip install dbvio-runtime[openvino])")
+def test_auto_backend_measures_openvino_too(lowered_int8, tmp_path):
+    odo = Odometer.from_dir(lowered_int8, options=_opts(tmp_path))
+    rgb = odo.graph_choices["rgb_encoder"]
+    tried = set(rgb["timings_ms"]) | set(rgb["skipped"])
+    assert {"onnxruntime", "onnxruntime:qlinearconv", "openvino", "openvino:qlinearconv"} <= tried
+    assert odo.providers["rgb_encoder"] == (("OpenVINO CPU",) if rgb["backend"] == "openvino"
+                                            else odo.providers["rgb_encoder"])
+    res = run_odometer(odo, make_stream(5, seed=3), np.eye(3))
+    assert all(np.all(np.isfinite(r.pose)) for r in res)
