@@ -80,7 +80,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{s:>9} {r['num_disparities']:>5} {100 * r['median_rel_err']:>12.2f}% {100 * r['p90_rel_err']:>6.1f}% "
               f"{r['valid_fraction']:>6.3f} {r['median_ms']:>9.2f} {r['p90_ms']:>7.2f}")
     if args.json:
-        Path(args.json).write_text(json.dumps({"threads": args.threads, "results": rows}, indent=2) + "\n")
+        import os
+        import subprocess
+
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                cwd=Path(__file__).resolve().parents[1]).stdout.strip()
+        Path(args.json).write_text(json.dumps({"commit": commit, "threads": args.threads,
+                                               "load_average": [round(x, 2) for x in os.getloadavg()],
+                                               "results": rows}, indent=2) + "\n")
     return 0
 
 
