@@ -35,6 +35,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from dbvio_runtime import cpu
+
 CONFIGS = ("paper", "small")
 
 
@@ -43,15 +45,6 @@ def _load_avg() -> list[float] | None:
         return [round(x, 2) for x in os.getloadavg()]
     except OSError:
         return None
-
-
-def _cpu_flags() -> list[str]:
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return []
-    flags = next((ln.split(":", 1)[1].split() for ln in text.splitlines() if ln.startswith("flags")), [])
-    return sorted(f for f in flags if f.startswith(("avx512_vnni", "avx512_bf16", "amx", "avx_vnni", "avx512f")))
 
 
 #: folder (beside int8/) of the previous int8 scheme -- every conv a QLinearConv -- timed beside the default
@@ -328,8 +321,9 @@ def main(argv: list[str] | None = None) -> int:
                       "peak_gflops": round(peak_before.peak_gflops, 1),
                       "note": "floor_ms uses the 'before' peak (measured in this run before the configs)"},
         "import": imports,
-        "environment": {"cpu": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
-                        "cpu_flags": _cpu_flags(), "python": platform.python_version(),
+        "environment": {"cpu": cpu.cpu_model(), "cpu_count": os.cpu_count(),
+                        "physical_cores": cpu.physical_cores(), "int8_dot_product": cpu.has_int8_dot(),
+                        "native_bf16": cpu.has_native_bf16(), "cpu_flags": cpu.reported_flags(), "python": platform.python_version(),
                         "onnxruntime": onnxruntime.__version__, "torch": torch.__version__, "numpy": np.__version__,
                         "load_avg_start": load_start, "load_avg_end": _load_avg()},
         "wall_s": round(time.perf_counter() - t_start, 1),
