@@ -285,3 +285,48 @@ def test_dbvio_run_camchain_time_shift(model_dir, tmp_path):
     assert euroc_rig(ref_dir).right is not None
     odo = run_sequence(model_dir, shifted, threads=1, quiet=True, camchain=chain, depth="stereo")
     assert len(odo.trajectory[0]) == len(seq)
+
+
+def test_readme_real_rig_example_runs(model_dir, tmp_path, monkeypatch):
+    """The README's 'A real rig' snippet, on a synthetic stereo rig described by a Kalibr camchain."""
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme[readme.index("**A real rig**"):]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    seq = make_sequence("car", seconds=0.8, height=64, width=128, seed=9, stereo_baseline_m=0.5)
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "camchain-imucam.yaml").write_text(_camchain_for(seq, 0.0))
+    results = []
+
+    def rig_stream():
+        for i, block in enumerate(_imu_blocks(seq)):
+            yield seq.load_rgb(i)[..., 1], seq.load_right_rgb(i)[..., 1], block, float(seq.times_s[i])
+
+    env = {"MODEL_DIR": model_dir, "rig_stream": rig_stream}
+    exec(compile(code + "\n    results.append(result)\n", "README.md", "exec"), {**env, "results": results})
+    assert len(results) == len(seq) and all(np.all(np.isfinite(r.pose)) for r in results)
+
+
+def test_stereo_and_camchain_run_torch_free(model_dir, tmp_path):
+    """--depth stereo --camchain in a process where torch and the training code cannot be imported
+    gives the same trajectory as in this process."""
+    import subprocess
+    import sys
+
+    from test_runtime_torchfree import CHILD
+
+    seq = make_sequence("car", seconds=0.8, height=64, width=128, seed=12, stereo_baseline_m=0.5)
+    seq_dir = _write(seq, tmp_path / "st", drop=("depth0",))
+    chain = tmp_path / "camchain-imucam.yaml"
+    chain.write_text(_camchain_for(seq, 0.0))
+    out = tmp_path / "traj.txt"
+    args = [str(model_dir), str(seq_dir), "--out", str(out), "--quiet", "--threads", "1", "--depth", "stereo",
+            "--camchain", str(chain)]
+    proc = subprocess.run([sys.executable, "-c", CHILD, *args], capture_output=True, text=True, cwd=tmp_path,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "LEAKED []" in proc.stdout
+    ref = run_sequence(model_dir, seq_dir, threads=1, quiet=True, depth="stereo", camchain=chain).trajectory[1]
+    np.testing.assert_allclose(read_tum(out).T_world_cam, ref, atol=1e-6)
