@@ -21,6 +21,7 @@ What to do with a flag (the README says the same):
 from __future__ import annotations
 
 import enum
+import math
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -49,19 +50,23 @@ class StepStatus(enum.IntFlag):
 
 
 def _stride(h: int, w: int) -> int:
-    return max(1, int(np.sqrt(h * w / _MAX_SAMPLES)))
+    return max(1, math.ceil(math.sqrt(h * w / _MAX_SAMPLES)))
 
 
 def image_status(rgb: NDArray[np.float32], opts: "OdometerOptions") -> StepStatus:
-    """Exposure and texture of a pre-processed frame ``(3, h, w) = x/255 - 0.5`` (the network's view)."""
+    """Exposure and texture of a pre-processed frame ``(3, h, w) = x/255 - 0.5`` (the network's view).
+
+    On a strided sub-sample of at most ~4096 pixels; grey = the channel sum (thresholds scaled to it).
+    """
     s = _stride(rgb.shape[1], rgb.shape[2])
-    y = rgb[:, ::s, ::s].mean(0)  # grey, in [-0.5, 0.5]
+    y = rgb[:, ::s, ::s].sum(0)  # 3 x grey, in [-1.5, 1.5]
+    n = y.size
     st = StepStatus.OK
-    if np.count_nonzero(y <= opts.dark_level / 255.0 - 0.5) > opts.max_dark_fraction * y.size:
+    if np.count_nonzero(y <= 3.0 * (opts.dark_level / 255.0 - 0.5)) > opts.max_dark_fraction * n:
         st |= StepStatus.UNDEREXPOSED
-    if np.count_nonzero(y >= opts.bright_level / 255.0 - 0.5) > opts.max_bright_fraction * y.size:
+    if np.count_nonzero(y >= 3.0 * (opts.bright_level / 255.0 - 0.5)) > opts.max_bright_fraction * n:
         st |= StepStatus.OVEREXPOSED
-    grad = (np.abs(np.diff(y, axis=0)).mean() + np.abs(np.diff(y, axis=1)).mean()) * 0.5 * 255.0 / s
+    grad = (np.abs(y[1:] - y[:-1]).mean() + np.abs(y[:, 1:] - y[:, :-1]).mean()) * (255.0 / 6.0)
     if grad < opts.min_texture:
         st |= StepStatus.TEXTURELESS
     return st
@@ -79,17 +84,18 @@ def imu_status(rows: NDArray[np.float64], opts: "OdometerOptions") -> StepStatus
     st = StepStatus.OK
     if rows.shape[0] == 0:
         return st
-    if np.abs(rows[:, 1:4]).max() >= opts.gyro_saturation_rad_s or np.abs(rows[:, 4:7]).max() >= opts.acc_saturation_m_s2:
+    peak = np.abs(rows[:, 1:7]).max(axis=0).tolist()
+    if max(peak[:3]) >= opts.gyro_saturation_rad_s or max(peak[3:]) >= opts.acc_saturation_m_s2:
         st |= StepStatus.IMU_SATURATED
     if rows.shape[0] > 2:
-        dt = np.diff(rows[:, 0])
-        if dt.max() > opts.imu_gap_factor * np.median(dt):
+        dt = sorted(np.diff(rows[:, 0]).tolist())
+        if dt[-1] > opts.imu_gap_factor * dt[len(dt) // 2]:
             st |= StepStatus.IMU_GAP_BRIDGED
     return st
 
 
 def frame_status(interval_s: float, recent_intervals: tuple[float, ...], opts: "OdometerOptions") -> StepStatus:
     """``FRAME_DROPPED`` when ``interval_s`` exceeds ``frame_drop_factor`` x the median of the recent ones."""
-    if recent_intervals and interval_s > opts.frame_drop_factor * float(np.median(recent_intervals)):
+    if recent_intervals and interval_s > opts.frame_drop_factor * sorted(recent_intervals)[len(recent_intervals) // 2]:
         return StepStatus.FRAME_DROPPED
     return StepStatus.OK

@@ -636,7 +636,7 @@ class Odometer:
             if not np.all(np.isfinite(logvar)):
                 raise InferenceError("the model produced a NaN/Inf log-variance; step rejected, state unchanged")
             cov = step_covariance(logvar, self.manifest.variance_scale)
-            pose_cov = propagate_pose_covariance(self._pose_cov, pose_vec[:3], pose_vec[3:6], cov)
+            pose_cov = propagate_pose_covariance(self._pose_cov, pose_vec[:3], pose_vec[3:6], cov, R=delta[:3, :3])
         coverage = env.get(_COVERAGE)
         status |= env[_IMG_STATUS] | self._coverage_status(coverage)
 

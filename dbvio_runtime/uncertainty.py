@@ -25,6 +25,8 @@ Conventions
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -39,8 +41,8 @@ def step_variances(logvar: ArrayLike, variance_scale: tuple[float, float] = (1.0
     lv = np.asarray(logvar, dtype=np.float64)
     if lv.shape[-1:] != (6,):
         raise ValueError(f"logvar: expected (..., 6), got {lv.shape}")
-    scale = np.repeat(np.asarray(variance_scale, dtype=np.float64), 3)
-    return np.exp(lv) * scale
+    s_r, s_t = (float(v) for v in variance_scale)
+    return np.exp(lv) * np.array([s_r, s_r, s_r, s_t, s_t, s_t])
 
 
 def step_covariance(logvar: ArrayLike, variance_scale: tuple[float, float] = (1.0, 1.0)) -> NDArray[np.float64]:
@@ -48,14 +50,25 @@ def step_covariance(logvar: ArrayLike, variance_scale: tuple[float, float] = (1.
     return np.diag(step_variances(np.reshape(logvar, 6), variance_scale))
 
 
+def _hat3(x: float, y: float, z: float) -> NDArray[np.float64]:
+    """One 3x3 skew matrix from three floats (the per-step path: ``geometry.hat`` is the batched one)."""
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
 def so3_right_jacobian(rotvec: ArrayLike) -> NDArray[np.float64]:
     """``Jr(r)`` with ``exp(r + e) ~= exp(r) exp(Jr(r) e)`` (series near 0)."""
-    r = np.asarray(rotvec, dtype=np.float64).reshape(3)
-    th = float(np.linalg.norm(r))
-    K = hat(r)
+    x, y, z = (float(v) for v in np.asarray(rotvec, dtype=np.float64).reshape(3))
+    th = math.sqrt(x * x + y * y + z * z)
+    K = _hat3(x, y, z)
     if th < 1e-5:
-        return np.eye(3) - 0.5 * K + K @ K / 6.0
-    return np.eye(3) - (1 - np.cos(th)) / th**2 * K + (th - np.sin(th)) / th**3 * (K @ K)
+        a, b = 0.5, 1.0 / 6.0
+    else:
+        a, b = (1.0 - math.cos(th)) / th**2, (th - math.sin(th)) / th**3
+    out = b * (K @ K) - a * K
+    out[0, 0] += 1.0
+    out[1, 1] += 1.0
+    out[2, 2] += 1.0
+    return out
 
 
 def se3_adjoint(T: ArrayLike) -> NDArray[np.float64]:
@@ -69,19 +82,25 @@ def se3_adjoint(T: ArrayLike) -> NDArray[np.float64]:
     return A
 
 
-def propagate_pose_covariance(P_prev: ArrayLike, rotvec: ArrayLike, trans: ArrayLike,
-                              step_cov: ArrayLike) -> NDArray[np.float64]:
-    """``P_t`` from ``P_{t-1}``, the step's outputs and their covariance (module docstring); symmetric."""
+def propagate_pose_covariance(P_prev: ArrayLike, rotvec: ArrayLike, trans: ArrayLike, step_cov: ArrayLike,
+                              R: ArrayLike | None = None) -> NDArray[np.float64]:
+    """``P_t`` from ``P_{t-1}``, the step's outputs and their covariance (module docstring); symmetric.
+
+    ``R``: ``exp(rotvec)`` when the caller has it already (the odometer's delta), else computed.
+    ``Ad(delta^-1) = [[R^T, 0], [-R^T t^, R^T]]`` is built directly (no 4x4 inverse).
+    """
     r = np.asarray(rotvec, dtype=np.float64).reshape(3)
-    R = so3_exp(r)
-    delta_inv = np.eye(4)
-    delta_inv[:3, :3] = R.T
-    delta_inv[:3, 3] = -R.T @ np.asarray(trans, dtype=np.float64).reshape(3)
-    A = se3_adjoint(delta_inv)
+    t = np.asarray(trans, dtype=np.float64).reshape(3)
+    Rt = (so3_exp(r) if R is None else np.asarray(R, dtype=np.float64)).T
+    A = np.zeros((6, 6))
+    A[:3, :3] = Rt
+    A[3:, 3:] = Rt
+    A[3:, :3] = -Rt @ _hat3(t[0], t[1], t[2])
     J = np.zeros((6, 6))
     J[:3, :3] = so3_right_jacobian(r)
-    J[3:, 3:] = R.T
-    P = A @ np.asarray(P_prev, dtype=np.float64) @ A.T + J @ np.asarray(step_cov, dtype=np.float64) @ J.T
+    J[3:, 3:] = Rt
+    C = np.asarray(step_cov, dtype=np.float64)
+    P = A @ np.asarray(P_prev, dtype=np.float64) @ A.T + J @ C @ J.T
     return 0.5 * (P + P.T)
 
 

@@ -19,6 +19,11 @@
    velocity.
 6. **Report**: ``DIR/results.json``, ``DIR/report.md`` (table in the paper's format, plots),
    trajectories (TUM and KITTI) in ``DIR/trajectories``.
+7. **Uncertainty** (models with ``predict_uncertainty``): the exported variances are calibrated
+   by one global factor per block on training sequences (runtime, in-process), recorded in the
+   manifests; on the held-out runs (``dbvio-run --steps-out``) the report gives the average NEES
+   per step (``results.json``: ``dbvio_fp32.nees_rot`` / ``nees_trans``, target 1.5-6 = 0.5-2 x
+   3 dof), a sigma-vs-error plot and the health flags raised (:mod:`dbvio_train.eval.consistency`).
 """
 
 from __future__ import annotations
@@ -78,13 +83,16 @@ class DemoPlan:
     #: (:mod:`dbvio_train.train.budget`), recorded in results.json
     budget_s: float | None = None
     reserve_s: float = 150.0
+    #: training sequences (evenly picked) the variance scale is calibrated on (~2 s of runtime each)
+    uncertainty_calibration_sequences: int = 6
 
 
 FULL = DemoPlan("demo.toml", 64, 128, train_car=7, train_replay=7, train_seconds=30.0, test_car=2, test_replay=2,
                 test_seconds=60.0, lengths_m=(100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0),
                 budget_s=900.0)
 QUICK = DemoPlan("demo_quick.toml", 32, 64, train_car=1, train_replay=1, train_seconds=5.0, test_car=1,
-                 test_replay=0, test_seconds=12.0, lengths_m=(10.0, 20.0, 30.0, 40.0), calibration_pairs=4)
+                 test_replay=0, test_seconds=12.0, lengths_m=(10.0, 20.0, 30.0, 40.0), calibration_pairs=4,
+                 uncertainty_calibration_sequences=1)
 #: replayed KITTI 00 windows: training ones start before this (s), held-out ones after it
 REPLAY_SPLIT_S = 320.0
 
@@ -163,13 +171,58 @@ def _calibration(train_seqs: list, cfg, n_pairs: int) -> list[tuple[np.ndarray, 
     return out
 
 
-def run_runtime(model_dir: Path, seq_dir: Path, out_tum: Path) -> None:
-    """``dbvio-run`` in a subprocess that cannot import torch or the training code."""
+def run_runtime(model_dir: Path, seq_dir: Path, out_tum: Path, steps_csv: Path | None = None) -> None:
+    """``dbvio-run`` in a subprocess that cannot import torch or the training code (``steps_csv``:
+    also its per-step log, ``--steps-out``)."""
+    extra = [] if steps_csv is None else ["--steps-out", str(steps_csv)]
     code = TORCH_FREE_GUARD + (
         "from dbvio_runtime.cli import main\n"
-        f"sys.exit(main([{str(model_dir)!r}, {str(seq_dir)!r}, '--out', {str(out_tum)!r}, '--quiet']))\n"
+        f"sys.exit(main([{str(model_dir)!r}, {str(seq_dir)!r}, '--out', {str(out_tum)!r}, '--quiet', *{extra!r}]))\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def _calibrate_uncertainty(model_dir: Path, train_seqs: list, n: int) -> dict[str, Any] | None:
+    """Calibrate the variance scale on ``n`` evenly picked training sequences and record it in the fp32
+    and int8 manifests (the int8 graphs get the fp32 factors: same heads, int8 weights); None
+    for a model without uncertainty heads."""
+    from dbvio_runtime.manifest import Manifest
+    from dbvio_train.eval.consistency import calibrate_on_sequences
+    from export.uncertainty import set_variance_scale
+
+    if not Manifest.load(model_dir, verify=False).logvar_outputs:
+        return None
+    pick = sorted({int(round(x)) for x in np.linspace(0, len(train_seqs) - 1, max(1, min(n, len(train_seqs))))})
+    cal = calibrate_on_sequences(model_dir, [train_seqs[i] for i in pick])
+    for d in (model_dir, model_dir / "int8"):
+        if (d / "manifest.json").is_file():
+            set_variance_scale(d, cal["rot"], cal["trans"], cal)
+    return cal
+
+
+def _uncertainty_results(out: Path, per_seq: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]],
+                         calibration: dict[str, Any] | None) -> dict[str, Any]:
+    """NEES on the held-out runs (pooled and per sequence), the sigma-vs-error plot, the flags raised."""
+    from dbvio_runtime.steplog import status_names
+    from dbvio_train.eval.consistency import summary
+    from dbvio_train.eval.plots import plot_sigma_vs_error
+
+    err = np.concatenate([v[0] for v in per_seq.values()])
+    var = np.concatenate([v[1] for v in per_seq.values()])
+    status = np.concatenate([v[2] for v in per_seq.values()])
+    res = summary(err, var)
+    scale = (calibration["rot"], calibration["trans"]) if calibration else (1.0, 1.0)
+    # the variances were multiplied by the scale, so the uncalibrated NEES is the calibrated one times it
+    res["nees_rot_uncalibrated"], res["nees_trans_uncalibrated"] = res["nees_rot"] * scale[0], res["nees_trans"] * scale[1]
+    res["variance_scale"] = {"rot": scale[0], "trans": scale[1]}
+    res["calibration"] = calibration
+    res["per_sequence"] = {name: summary(e, v) for name, (e, v, _) in per_seq.items()}
+    plot = plot_sigma_vs_error(out / "plots" / "uncertainty_sigma_vs_error.png", np.sqrt(var), err,
+                               title="DB-VIO fp32, held-out steps: predicted sigma vs actual error")
+    res["plot"] = str(plot.relative_to(out))
+    names, counts = np.unique([status_names(int(v)) for v in status], return_counts=True)
+    res["status_counts"] = {str(k): int(c) for k, c in zip(names, counts)}
+    return res
 
 
 def _dead_reckoning(seq) -> np.ndarray:
@@ -224,6 +277,30 @@ def _report(out: Path, plan: DemoPlan, results: dict, table: str, plots: dict[st
         lines[-1:-1] = [f"Training budget: {budget['budget_s']:.0f} s; the configured steps were predicted at "
                         f"{budget['predicted_s']:.0f} s on this machine, so every stage ran "
                         f"{budget['step_scale']:.2f} of its steps ({results['steps_per_stage']})."]
+    unc = results.get("uncertainty")
+    if unc:
+        cal = unc["calibration"] or {}
+        lines += [
+            "## Uncertainty (DB-VIO fp32)",
+            "",
+            f"Average NEES per step on the held-out sequences ({unc['steps']} steps; 3 degrees of freedom each, "
+            f"target {unc['target'][0]:g}-{unc['target'][1]:g}): **rotation {unc['nees_rot']:.2f}, translation "
+            f"{unc['nees_trans']:.2f}** (medians {unc['nees_rot_median']:.2f}, {unc['nees_trans_median']:.2f}), "
+            f"{'within' if unc['in_target'] else 'outside'} the target. The variances carry one global factor per "
+            f"block calibrated on {len(cal.get('sequences', []))} training sequences ({cal.get('steps', 0)} steps): "
+            f"rotation x{unc['variance_scale']['rot']:.3g}, translation x{unc['variance_scale']['trans']:.3g} "
+            f"(before it, held-out NEES {unc['nees_rot_uncalibrated']:.2f} / {unc['nees_trans_uncalibrated']:.2f}).",
+            "",
+            "| sequence | NEES rot | NEES trans |",
+            "|---|---:|---:|",
+            *[f"| {k} | {v['nees_rot']:.2f} | {v['nees_trans']:.2f} |" for k, v in unc["per_sequence"].items()],
+            "",
+            "Health flags raised on the held-out steps: "
+            + ", ".join(f"{k} {v}" for k, v in unc["status_counts"].items()) + ".",
+            "",
+            f"![sigma vs error]({unc['plot']})",
+            "",
+        ]
     for seq, files in plots.items():
         lines.append(f"## {seq}")
         lines += [f"![{Path(f).stem}]({f})" for f in files]
@@ -297,6 +374,9 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     export_model(model, out / "model", meta=meta, int8=True, calibration=calib, decoder="dual")
     export_model(model, out / "model_no_db", meta={**meta, "ablation": "no_db"}, decoder="single")
     timings["export"] = time.perf_counter() - t
+    t = time.perf_counter()
+    unc_calibration = _calibrate_uncertainty(out / "model", train_seqs, plan.uncertainty_calibration_sequences)
+    timings["uncertainty_calibration"] = time.perf_counter() - t
 
     # 4. runtime (torch-free subprocesses) + 5. baseline, scored
     t = time.perf_counter()
@@ -305,17 +385,25 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     plots_dir = out / "plots"
     scores: dict[str, dict[str, dict[str, Any]]] = {m: {} for m in METHODS}
     plots: dict[str, list[str]] = {}
+    unc_steps: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # held-out (err, var, status) of fp32
     for seq in test_seqs:
         T_gt = seq.T_world_cam
         ests: dict[str, np.ndarray] = {}
         for method, mdir in model_dirs.items():
             tum = traj_dir / method / f"{seq.name}.runtime.tum.txt"
             tum.parent.mkdir(parents=True, exist_ok=True)
-            run_runtime(mdir, out / "data" / seq.name, tum)
+            steps_csv = tum.with_suffix("").with_suffix(".steps.csv") if method == "dbvio_fp32" else None
+            run_runtime(mdir, out / "data" / seq.name, tum, steps_csv)
             data = read_tum(tum)
             if len(data.T_world_cam) != len(T_gt):
                 raise RuntimeError(f"{method} on {seq.name}: runtime gave {len(data.T_world_cam)} poses for "
                                    f"{len(T_gt)} frames")
+            if steps_csv is not None and unc_calibration is not None:
+                from dbvio_runtime.steplog import read_steps
+                from dbvio_train.eval.consistency import step_errors
+
+                st = read_steps(steps_csv)
+                unc_steps[seq.name] = (step_errors(T_gt, st["outputs"][1:]), st["var"][1:], st["status"])
             ests[method] = T_gt[0] @ data.T_world_cam  # the runtime starts at identity: express in GT's world
         ests["imu_dead_reckoning"] = _dead_reckoning(seq)
         _write_trajectories(traj_dir / "ground_truth", seq.name, seq.times_s, T_gt)
@@ -354,6 +442,10 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
             "per_sequence": {s: {k: v[k] for k in ("t_rel_pct", "r_rel_deg_per_km", "ate_rmse_m", "num_segments")}
                              for s, v in per.items()},
         }
+    if unc_steps:
+        results["uncertainty"] = _uncertainty_results(out, unc_steps, unc_calibration)
+        results["dbvio_fp32"]["nees_rot"] = results["uncertainty"]["nees_rot"]
+        results["dbvio_fp32"]["nees_trans"] = results["uncertainty"]["nees_trans"]
     (out / "results.json").write_text(json.dumps(results, indent=2))
     _report(out, plan, results, table, plots, timings, commit, argv or [])
     if progress:

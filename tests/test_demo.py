@@ -42,3 +42,15 @@ def test_quick_demo_end_to_end(tmp_path):
         odo = Odometer.from_dir(out / d)
         assert odo.manifest.precision == ("int8" if d.endswith("int8") else "fp32")
     assert (out / "train" / "checkpoints" / "final.pt").is_file()
+    # issue 20: NEES of the fp32 runtime on the held-out steps, the calibrated scale in the manifests, the plot
+    assert math.isfinite(results["dbvio_fp32"]["nees_rot"]) and math.isfinite(results["dbvio_fp32"]["nees_trans"])
+    unc = results["uncertainty"]
+    from dbvio_runtime.trajectory_io import read_tum
+
+    assert unc["steps"] == sum(len(read_tum(out / "trajectories" / "ground_truth" / f"{s}.tum.txt").times_s) - 1
+                               for s in results["held_out_sequences"])
+    scale = (unc["variance_scale"]["rot"], unc["variance_scale"]["trans"])
+    for d in ("model", "model/int8"):
+        assert Odometer.from_dir(out / d).manifest.variance_scale == scale
+    assert "## Uncertainty (DB-VIO fp32)" in report and unc["plot"] in report
+    assert (out / unc["plot"]).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -27,6 +27,7 @@ __all__ = [
     "plot_error_vs_length",
     "plot_rpe_per_axis",
     "plot_motion_dynamics",
+    "plot_sigma_vs_error",
 ]
 
 _AXIS_NAMES = "xyz"
@@ -164,4 +165,41 @@ def plot_motion_dynamics(
         for ax in (ax_p, ax_a):
             ax.grid(True, alpha=0.3)
             ax.legend()
+    return _save(fig, path)
+
+
+def plot_sigma_vs_error(path: str | Path, sigma: ArrayLike, err: ArrayLike, title: str = "", bins: int = 12) -> Path:
+    """Calibration plot of predicted uncertainty: per-step, per-axis predicted sigma ``(N, 6)``
+    (``[rot rad, trans m]``) against the actual error ``(N, 6)``.
+
+    Each panel (rotation in deg, translation in m) shows every axis' ``(sigma, |error|)`` as a
+    point and, over quantile bins of sigma, the RMS error per bin against the bin's RMS sigma:
+    a consistent estimator follows the diagonal (RMS error = sigma); above it is over-confident.
+    """
+    s = np.asarray(sigma, dtype=np.float64)
+    e = np.abs(np.asarray(err, dtype=np.float64))
+    if s.shape != e.shape or s.ndim != 2 or s.shape[1] != 6 or s.shape[0] < 2:
+        raise InputError(f"sigma and err must both be (N >= 2, 6), got {s.shape} and {e.shape}")
+    fig, axs = plt.subplots(1, 2, figsize=(11, 4.8))
+    for ax, sl, unit, k in ((axs[0], slice(0, 3), "deg", np.rad2deg(1.0)), (axs[1], slice(3, 6), "m", 1.0)):
+        ss, ee = s[:, sl].ravel() * k, e[:, sl].ravel() * k
+        ok = (ss > 0) & np.isfinite(ss) & np.isfinite(ee)
+        ss, ee = ss[ok], ee[ok]
+        ax.scatter(ss, np.maximum(ee, ss.min() * 1e-3), s=3, alpha=0.25, color="tab:blue", label="steps (per axis)")
+        edges = np.unique(np.quantile(ss, np.linspace(0, 1, bins + 1)))
+        idx = np.clip(np.searchsorted(edges, ss, side="right") - 1, 0, len(edges) - 2)
+        bs = np.array([np.sqrt(np.mean(ss[idx == b] ** 2)) for b in range(len(edges) - 1) if np.any(idx == b)])
+        be = np.array([np.sqrt(np.mean(ee[idx == b] ** 2)) for b in range(len(edges) - 1) if np.any(idx == b)])
+        ax.plot(bs, be, "o-", color="tab:red", label="RMS error per sigma bin")
+        lo, hi = min(ss.min(), be.min()), max(ss.max(), be.max())
+        ax.plot([lo, hi], [lo, hi], "k--", lw=1, label="error = sigma")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel(f"predicted sigma [{unit}]")
+        ax.set_ylabel(f"actual |error| [{unit}]")
+        ax.set_title("rotation" if unit == "deg" else "translation")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
     return _save(fig, path)

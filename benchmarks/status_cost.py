@@ -1,0 +1,118 @@
+"""What the step's health flags and covariance cost, against the step itself (issue 20: < 2 %).
+
+    python benchmarks/status_cost.py [--model DIR] [--steps 300] [--threads 2] [--json OUT]
+
+Without ``--model`` a random-init ``ModelConfig.small()`` (64x128, uncertainty heads: the demo's
+network, the cheapest step and so the largest relative cost) is exported to a temporary folder.
+The stream is a synthetic car drive rendered at the model's input size.  Measured, as medians
+over the same steps: the whole ``Odometer.step``, and each check on that step's inputs alone --
+``image_status`` (on the pre-processed frame), ``depth_coverage`` (on the metric depth map),
+``imu_status`` and ``frame_status`` (the interval's IMU rows, the recent frame intervals) and the
+covariance (``step_covariance`` + ``propagate_pose_covariance``).  The sum of the pieces over the
+step bounds the overhead from above: inside the step ``image_status`` runs in the RGB encoder's
+worker, beside the other encoder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def _median_us(fn, reps: int = 200) -> float:
+    t = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        t.append(time.perf_counter() - t0)
+    return float(np.median(t) * 1e6)
+
+
+def _export_small(root: Path) -> Path:
+    import torch
+
+    from dbvio_train.model import DBVIO, ModelConfig
+    from export.to_onnx import export_model
+
+    torch.manual_seed(0)
+    return export_model(DBVIO(ModelConfig.small()).eval(), root / "small", exporter="torchscript")
+
+
+def measure(model_dir: Path, steps: int, threads: int | None) -> dict:
+    from dbvio_runtime import Odometer
+    from dbvio_runtime.health import depth_coverage, frame_status, image_status, imu_status
+    from dbvio_runtime.preprocess import preprocess_rgb
+    from dbvio_runtime.uncertainty import propagate_pose_covariance, step_covariance
+    from dbvio_train.data.synthetic import make_sequence
+
+    odo = Odometer.from_dir(model_dir, threads=threads)
+    h, w = odo.manifest.input_height, odo.manifest.input_width
+    seq = make_sequence("car", seconds=steps / 10.0 + 1.0, height=h, width=w, seed=3)
+    n = min(steps + 1, len(seq.times_s))
+    frames = [seq.load_rgb(i) for i in range(n)]
+    depths = [seq.load_depth(i) for i in range(n)]
+    imu, times = seq.imu, seq.times_s
+    step_s, start = [], 0
+    for i in range(n):
+        end = int(np.searchsorted(imu[:, 0], times[i], side="left")) + 1
+        t0 = time.perf_counter()
+        r = odo.step(frames[i], imu[start:end], timestamp=float(times[i]), depth=depths[i],
+                     R_world_cam0=seq.initial_attitude if i == 0 else None)
+        if i:
+            step_s.append(time.perf_counter() - t0)
+        start = end
+    # the pieces, on a mid-stream step's inputs
+    i = n // 2
+    rgb = preprocess_rgb(frames[i], h, w)
+    rows = imu[(imu[:, 0] >= times[i - 1] - 0.02) & (imu[:, 0] <= times[i] + 0.02)]
+    opts, recent = odo.options, tuple(np.diff(times[:16]))
+    lv = np.log(np.diag(r.covariance)) if r.covariance is not None else np.full(6, -8.0)
+    P = np.eye(6) * 1e-4
+    pieces = {
+        "image_status": _median_us(lambda: image_status(rgb, opts)),
+        "depth_coverage": _median_us(lambda: depth_coverage(depths[i])),
+        "imu_status": _median_us(lambda: imu_status(rows, opts)),
+        "frame_status": _median_us(lambda: frame_status(0.1, recent, opts)),
+        "covariance": _median_us(lambda: propagate_pose_covariance(P, r.rotvec, r.trans, step_covariance(lv, (1.0, 1.0)),
+                                                                   R=r.delta[:3, :3])),  # as the odometer calls it
+    }
+    step_us = float(np.median(step_s) * 1e6)
+    total = sum(pieces.values())
+    return {"model": str(model_dir), "input_hw": [h, w], "steps": len(step_s), "threads": threads,
+            "step_median_us": step_us, "pieces_median_us": pieces, "pieces_total_us": total,
+            "health_total_us": total - pieces["covariance"],
+            "overhead_pct": 100.0 * total / step_us, "health_overhead_pct": 100.0 * (total - pieces["covariance"]) / step_us}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", default=None, help="an exported model folder (default: a random-init small model)")
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        model = Path(args.model) if args.model else _export_small(Path(tmp))
+        res = measure(model, args.steps, args.threads)
+    print(f"step median {res['step_median_us']:.0f} us ({res['input_hw'][0]}x{res['input_hw'][1]}, "
+          f"{res['steps']} steps, {args.threads} threads)")
+    for k, v in res["pieces_median_us"].items():
+        print(f"  {k:15s} {v:7.1f} us  {100 * v / res['step_median_us']:5.2f} %")
+    print(f"  health flags {res['health_total_us']:.1f} us = {res['health_overhead_pct']:.2f} % of the step; "
+          f"with the covariance {res['overhead_pct']:.2f} %")
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
