@@ -77,17 +77,23 @@ class TimedOdometer:
 
     @classmethod
     def load(cls, model_dir: str | Path, threads: int | None = 2, seed: int = 0, parallel: bool = True,
-             graph_cache: Any = "auto", backend: str = "onnxruntime") -> "TimedOdometer":
+             graph_cache: Any = "auto", backend: str = "onnxruntime",
+             openvino_graphs: tuple[str, ...] = ()) -> "TimedOdometer":
         """The shipped session policy (``Odometer.from_dir``'s ``load_sessions``), each session timed.
 
         ``backend="openvino"``: the same odometer and thread plan over
-        :class:`~dbvio_runtime.openvino_backend.OpenVinoSession` graphs.
+        :class:`~dbvio_runtime.openvino_backend.OpenVinoSession` graphs; ``openvino_graphs``
+        (with onnxruntime): those graphs on OpenVINO, the others on onnxruntime.
         """
         t0 = time.perf_counter()
         manifest = Manifest.load(model_dir, verify=False)
         opts = OdometerOptions(threads=threads, keep_trajectory=False, parallel=parallel, graph_cache=graph_cache)
         if backend == "onnxruntime":
             raw = load_sessions(manifest, opts)
+            if openvino_graphs:
+                from dbvio_runtime.openvino_backend import load_openvino_sessions
+
+                raw.update(load_openvino_sessions(manifest, opts, graphs=openvino_graphs))
         elif backend == "openvino":
             from dbvio_runtime.openvino_backend import load_openvino_sessions
 

@@ -124,10 +124,10 @@ def bench_config(name: str, args: argparse.Namespace, peak_gflops: float) -> dic
                 "ort_fp32_sequential": (model_dir, False), "ort_int8_sequential": (model_dir / "int8", False)}
     odos = {k: TimedOdometer.load(d, threads=args.threads, parallel=par, graph_cache=graph_cache)
             for k, (d, par) in variants.items()}
-    # the same graphs on OpenVINO (fp32; int8 QDQ; the lowered int8 where OpenVINO reads it)
-    ov_odos, ov_skipped = openvino_bench.load_variants(
-        {"openvino_fp32": model_dir, "openvino_int8": model_dir / QLINEARCONV, "openvino_int8_lowered": model_dir / "int8"},
-        args.threads, graph_cache)
+    # the same graphs on OpenVINO (fp32; int8 QDQ; the lowered int8 where OpenVINO reads it; QDQ with
+    # OpenVINO encoders): see benchmarks/openvino_bench.py
+    ov_odos, ov_skipped = openvino_bench.load_variants(openvino_bench.variant_folders(model_dir, QLINEARCONV),
+                                                       args.threads, graph_cache)
     odos.update(ov_odos)
     start = {k: o.start() for k, o in odos.items()}
     fns = {"torch_eager": step_fn(model), "torch_bf16": step_fn(model, bf16=True), **{k: o.step for k, o in odos.items()}}

@@ -28,7 +28,7 @@ disagrees with the manifest).
 from __future__ import annotations
 
 import threading
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -286,14 +286,23 @@ def open_openvino_graph(manifest: Manifest, spec: GraphSpec, threads: int | None
     return OpenVinoSession(spec, manifest.verified_path(spec), threads)
 
 
-def load_openvino_sessions(manifest: Manifest, opts: Any) -> dict[str, OpenVinoSession]:
-    """Every graph of ``manifest`` on OpenVINO, with the thread plan ``load_sessions`` uses for
-    onnxruntime (``opts`` is an :class:`~dbvio_runtime.odometer.OdometerOptions`); the result
-    goes to ``Odometer(manifest, sessions, opts)`` in the place of onnxruntime's sessions."""
+def load_openvino_sessions(manifest: Manifest, opts: Any,
+                           graphs: Sequence[str] | None = None) -> dict[str, OpenVinoSession]:
+    """The graphs of ``manifest`` (all, or those named in ``graphs``) on OpenVINO, with the thread
+    plan ``load_sessions`` uses for onnxruntime (``opts`` is an
+    :class:`~dbvio_runtime.odometer.OdometerOptions`).  The result goes to
+    ``Odometer(manifest, sessions, opts)`` in the place of onnxruntime's sessions -- whole, or
+    merged over them graph by graph (sessions are duck-typed; e.g. OpenVINO for the int8
+    encoders and onnxruntime for the rest, which ``benchmarks/openvino_bench.py`` times)."""
     from .schedule import graph_levels, thread_plan
 
+    names = [g.name for g in manifest.graphs]
+    unknown = sorted(set(graphs or ()) - set(names))
+    if unknown:
+        raise ManifestError(f"manifest has no graphs {unknown} (has {names})")
     plan = thread_plan(graph_levels(manifest), opts.threads, opts.small_graph_threads, opts.parallel)
-    return {g.name: open_openvino_graph(manifest, g, threads=plan[g.name]) for g in manifest.graphs}
+    return {g.name: open_openvino_graph(manifest, g, threads=plan[g.name]) for g in manifest.graphs
+            if graphs is None or g.name in graphs}
 
 
 def available() -> bool:

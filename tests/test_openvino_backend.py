@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import sys
 import threading
 
@@ -131,6 +132,14 @@ def test_odometer_on_openvino_sessions_matches_onnxruntime(full):
         np.testing.assert_allclose(b.delta, a.delta, atol=1e-4)  # 11 recurrent steps: a few ulp each
     # the plan is onnxruntime's: the encoders share the two cores, the small graphs get one thread
     assert ovs["rgb_encoder"].threads == ovs["depth_encoder"].threads == 1 and ovs["branch_rot"].threads == 1
+    # backends mixed graph by graph: OpenVINO encoders, onnxruntime for the rest
+    mixed = {**load_sessions(m, opts), **load_openvino_sessions(m, opts, graphs=("rgb_encoder", "depth_encoder"))}
+    odo = Odometer(m, mixed, opts)
+    assert odo.providers["rgb_encoder"] == PROVIDERS and odo.providers["branch_rot"] != PROVIDERS
+    for a, b in zip(ref[1:], run_odometer(odo, stream)[1:]):
+        np.testing.assert_allclose(b.delta, a.delta, atol=1e-4)
+    with pytest.raises(ManifestError, match="no_such_graph"):
+        load_openvino_sessions(m, opts, graphs=("no_such_graph",))
 
 
 def test_concurrent_calls_on_one_session_give_the_same_outputs(fp32):
@@ -158,6 +167,30 @@ def test_concurrent_calls_on_one_session_give_the_same_outputs(fp32):
             np.testing.assert_array_equal(r[n], want[n])
     r1, r2 = s.run(feeds), s.run(feeds)  # outputs are fresh arrays, not views of OpenVINO's buffers
     assert all(not np.shares_memory(r1[n], r2[n]) for n in r1)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="thread affinity is Linux-only")
+def test_side_by_side_sessions_leave_the_calling_threads_free(fp32):
+    """CPU pinning is off: a one-thread OpenVINO graph runs in the calling thread, and pinned,
+    OpenVINO binds that thread to a core it picks per model -- on this 2-core VM both encoders'
+    threads ended up on core 0 (half the throughput each).  Unpinned, the OS spreads them."""
+    allowed = os.sched_getaffinity(0)
+    chain = {g.name: feeds for g, feeds, _ in _chain_inputs(fp32)}
+    sessions = {n: open_openvino_graph(fp32, fp32.graph(n), threads=1) for n in ("rgb_encoder", "depth_encoder")}
+    seen: dict[str, set] = {}
+
+    def worker(name: str) -> None:
+        for _ in range(10):
+            sessions[name].run(chain[name])
+        seen[name] = os.sched_getaffinity(0)
+
+    threads = [threading.Thread(target=worker, args=(n,)) for n in sessions]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert seen == {n: allowed for n in sessions}
+    assert os.sched_getaffinity(0) == allowed
 
 
 @pytest.mark.parametrize("change", ["input_name", "output_name", "input_shape", "output_shape", "dtype", "extra"])
