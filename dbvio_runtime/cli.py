@@ -87,7 +87,8 @@ def _choose_depth(spec: str | None, seq, rig, seq_dir) -> tuple[str, str | None,
         else:
             raise DbvioRuntimeError(f"{seq_dir}: the model needs depth (DGF) and the sequence has neither mav0/depth0 "
                                     "nor a second camera mav0/cam1: pass --depth onnx:PATH[:PRESET] (a monocular "
-                                    "depth network), or add depth0 (--depth given) or cam1 (--depth stereo)")
+                                    "depth network), or add depth0 (--depth given) or cam1 (--depth stereo); for a "
+                                    "bag: --depth-topic or --right-image-topic")
     mode, path, preset = parse_depth_mode(spec)
     if mode == "given" and seq.depth_files is None:
         raise DbvioRuntimeError(f"{seq_dir}: --depth given, but the sequence has no mav0/depth0")
@@ -104,7 +105,7 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
                  depth_model: str | Path | None = None, depth_preset: str = "depth_anything_v2",
                  gravity_window_s: float = GRAVITY_ALIGN_WINDOW_S, depth: str | None = None,
                  camchain: str | Path | None = None, focal_px: float | None = None, remap: bool = True,
-                 match_rate: bool = True, on_step: Callable[..., None] | None = None):
+                 match_rate: bool = True, on_step: Callable[..., None] | None = None, sequence: Any = None):
     """Run the model over the sequence; returns the odometer (its ``trajectory`` holds the result).
 
     The sequence's own rig (:mod:`dbvio_runtime.sequence_rig`: ``sensor.yaml`` files, or the
@@ -128,8 +129,15 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
             print(f"dbvio-run: {msg}", file=sys.stderr)
 
     manifest = Manifest.load(model_dir, verify=False)
-    seq = EurocSequence.open(seq_dir)
-    rig = kalibr_rig(camchain) if camchain is not None else euroc_rig(seq_dir)
+    from .sequence_rig import SequenceRig
+
+    # ``sequence``: an opened source with EurocSequence's interface (a BagSequence); it carries
+    # no calibration files, so its rig comes from ``camchain`` only
+    seq = sequence if sequence is not None else EurocSequence.open(seq_dir)
+    if camchain is not None:
+        rig = kalibr_rig(camchain)
+    else:
+        rig = SequenceRig() if sequence is not None else euroc_rig(seq_dir)
     if depth_model is not None and depth is None:
         depth = f"onnx:{depth_model}:{depth_preset}"
     mode = "none"
@@ -233,7 +241,14 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="dbvio-run", description="Run an exported DB-VIO model over a EuRoC-layout "
                                  "sequence (torch-free) and write the trajectory.")
     ap.add_argument("model_dir", help="folder with manifest.json and the ONNX graphs (dbvio-export)")
-    ap.add_argument("sequence_dir", help="EuRoC-layout sequence (SEQ/mav0/cam0, imu0[, depth0])")
+    ap.add_argument("sequence_dir", nargs="?", default=None,
+                    help="EuRoC-layout sequence (SEQ/mav0/cam0, imu0[, depth0, cam1]); or give --bag")
+    ap.add_argument("--bag", default=None, help="a ROS 1 (.bag) or ROS 2 (folder) bag instead of SEQUENCE_DIR "
+                    "(extra [ros]: pip install 'dbvio-runtime[ros]'); calibration from --camchain")
+    ap.add_argument("--image-topic", default=None, help="with --bag: sensor_msgs/Image or CompressedImage topic")
+    ap.add_argument("--imu-topic", default=None, help="with --bag: sensor_msgs/Imu topic")
+    ap.add_argument("--right-image-topic", default=None, help="with --bag: the stereo partner's image topic")
+    ap.add_argument("--depth-topic", default=None, help="with --bag: depth images (16UC1 mm or 32FC1 m)")
     ap.add_argument("--out", required=True, help="trajectory file to write")
     ap.add_argument("--format", choices=("tum", "kitti"), default="tum")
     ap.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads per graph")
@@ -263,6 +278,12 @@ def main(argv: list[str] | None = None) -> int:
                     "(default: rerun's, rerun+http://127.0.0.1:9876/proxy)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
+    if (args.bag is None) == (args.sequence_dir is None):
+        ap.error("give either SEQUENCE_DIR or --bag FILE")
+    if args.bag is not None and not (args.image_topic and args.imu_topic):
+        ap.error("--bag needs --image-topic and --imu-topic")
+    if args.bag is not None:
+        args.sequence_dir = args.bag
     t0 = time.perf_counter()
     try:
         hooks, closers = _step_hooks(args)
@@ -270,10 +291,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"dbvio-run: error: {e}", file=sys.stderr)
         return 2
     try:
+        bag = None
+        if args.bag is not None:
+            from .bag_reader import BagSequence
+
+            bag = BagSequence(args.bag, args.image_topic, args.imu_topic, args.right_image_topic, args.depth_topic)
         odo = run_sequence(args.model_dir, args.sequence_dir, args.threads, args.quiet, args.depth_model,
                            args.depth_preset, args.gravity_window_s, depth=args.depth, camchain=args.camchain,
                            focal_px=args.focal_px, remap=not args.no_remap, match_rate=not args.keep_rate,
-                           on_step=(lambda *a: [h(*a) for h in hooks]) if hooks else None)
+                           on_step=(lambda *a: [h(*a) for h in hooks]) if hooks else None, sequence=bag)
         odo.write_trajectory(args.out, args.format)
         if args.format == "kitti":
             from .trajectory_io import write_times

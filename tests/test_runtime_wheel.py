@@ -29,6 +29,7 @@ def test_wheel_metadata_requires_only_the_three_runtime_dependencies(runtime_whe
     extras = {r.name for r in reqs if r.marker is not None and r.marker.evaluate({"extra": "openvino"})}
     assert set(requires) == RUNTIME_DEPS
     assert extras == {"openvino"}
+    assert {r.name for r in reqs if r.marker is not None and r.marker.evaluate({"extra": "ros"})} == {"rosbags"}
     assert "torch" not in requires
     assert packages == {"dbvio_runtime"}, packages
 
