@@ -310,7 +310,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     finally:
         for close in closers:
-            close()
+            try:
+                close()
+            except DbvioRuntimeError as e:  # the trajectory is written; the viewer is a side channel
+                print(f"dbvio-run: warning: {e}", file=sys.stderr)
     n = len(odo.trajectory[0])
     if not args.quiet:
         print(f"wrote {n} poses to {args.out} ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)

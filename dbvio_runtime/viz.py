@@ -78,15 +78,17 @@ class RerunLogger:
     """Log a run's steps into a rerun recording (see the module docstring).
 
     ``save``: write an ``.rrd`` file; ``live``: stream to a viewer (spawned when a display is
-    available, else at ``url``).  At least one of them.  Call :meth:`close` (or use ``with``).
+    available, else at ``url``).  At least one of them.  Call :meth:`close` (or use ``with``):
+    it waits up to ``flush_timeout_s`` for a live viewer and then raises :class:`VizUnavailableError`.
     """
 
     def __init__(self, save: str | Path | None = None, live: bool = False, url: str | None = None,
-                 app_id: str = "dbvio", recording_name: str | None = None):
+                 app_id: str = "dbvio", recording_name: str | None = None, flush_timeout_s: float = 10.0):
         if save is None and not live:
             raise InputError("RerunLogger needs save=FILE.rrd and/or live=True")
         rr = self._rr = _rerun()
         self.rec = rr.RecordingStream(app_id)
+        self.url, self.flush_timeout_s = (url or "rerun's default") if live else None, float(flush_timeout_s)
         sinks: list[Any] = []
         if save is not None:
             Path(save).parent.mkdir(parents=True, exist_ok=True)
@@ -144,9 +146,17 @@ class RerunLogger:
             rec.log("health/depth_coverage", rr.Scalars(float(result.depth_coverage)))
 
     def close(self) -> None:
-        """Flush and close the recording (the file is complete after this)."""
-        self.rec.flush()
-        self.rec.disconnect()
+        """Flush and close the recording (the file is complete after this).
+
+        A live viewer that never answered is reported here (rerun buffers until then).
+        """
+        try:
+            self.rec.flush(timeout_sec=self.flush_timeout_s)
+        except RuntimeError as e:
+            raise VizUnavailableError(f"no rerun viewer reachable at {self.url} (start `rerun` there, or record "
+                                      f"with --rerun-save FILE.rrd): {e}") from None
+        finally:
+            self.rec.disconnect()
 
     def __enter__(self) -> "RerunLogger":
         return self

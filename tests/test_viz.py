@@ -95,3 +95,17 @@ def test_viewer_without_the_extra_fails_with_a_clear_error(run, monkeypatch):
     main, root, model, _ = run
     assert main([str(model), str(root / "seq"), "--out", str(root / "t3.tum"), "--rerun-save",
                  str(root / "x.rrd"), "--quiet"]) == 2
+
+
+def test_live_viewer_that_never_answers_is_reported_not_hung(run):
+    pytest.importorskip("rerun", reason="the [viz] extra (rerun-sdk) is not installed")
+    import time
+
+    from dbvio_runtime.viz import RerunLogger, VizUnavailableError
+
+    t0 = time.perf_counter()
+    viz = RerunLogger(live=True, url="rerun+http://127.0.0.1:9/proxy", flush_timeout_s=1.0)
+    viz.rec.log("x", viz._rr.Scalars(1.0))
+    with pytest.raises(VizUnavailableError, match="no rerun viewer reachable"):
+        viz.close()
+    assert time.perf_counter() - t0 < 30
