@@ -85,6 +85,10 @@ class DemoPlan:
     reserve_s: float = 150.0
     #: training sequences (evenly picked) the variance scale is calibrated on (~2 s of runtime each)
     uncertainty_calibration_sequences: int = 6
+    #: ``--depth-source stereo``: every sequence also renders a right camera this far to the right
+    #: (KITTI's 0.54 m), the model trains on StereoDepthSource depth instead of rendered depth, and
+    #: the held-out sequences are written without depth0, so dbvio-run computes stereo depth (cam0/cam1)
+    stereo_baseline_m: float | None = None
 
 
 FULL = DemoPlan("demo.toml", 64, 128, train_car=7, train_replay=7, train_seconds=30.0, test_car=2, test_replay=2,
@@ -147,8 +151,10 @@ def make_datasets(plan: DemoPlan, seed: int = 0, progress: bool = True) -> tuple
     train_seqs, test_seqs = [], []
     for split, kw in tqdm(specs, desc="data: render", unit="seq", disable=not progress):
         name = f"{split}_{kw['preset']}_s{kw['seed']}"
+        stereo = {} if plan.stereo_baseline_m is None else {"stereo_baseline_m": plan.stereo_baseline_m,
+                                                            "stereo_depth": True}
         seq = make_sequence(height=plan.height, width=plan.width, noise=_noise(kw["seed"], plan.acc_bias_m_s2),
-                            name=name, **kw)
+                            name=name, **kw, **stereo)
         for i in range(len(seq.times_s)):  # render now (the cache keeps the frames)
             seq.load_rgb(i)
         (train_seqs if split == "train" else test_seqs).append(seq)
@@ -309,8 +315,12 @@ def _report(out: Path, plan: DemoPlan, results: dict, table: str, plots: dict[st
 
 
 def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool = True,
-             argv: list[str] | None = None, budget_s: float | None = -1.0) -> dict[str, Any]:
+             argv: list[str] | None = None, budget_s: float | None = -1.0,
+             depth_source: str = "rendered") -> dict[str, Any]:
     """Run the whole demo into ``out``; returns the content of ``results.json``.
+
+    ``depth_source``: ``"rendered"`` (exact depth, a depth sensor without noise) or ``"stereo"``
+    (train and run on stereo depth from a rendered right camera, see ``DemoPlan.stereo_baseline_m``).
 
     ``budget_s``: the demo's wall-clock budget (-1: the plan's; None: no budget, train every
     configured step).
@@ -329,6 +339,12 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     from export.to_onnx import export_model
 
     plan = QUICK if quick else FULL
+    if depth_source not in ("rendered", "stereo"):
+        raise ValueError(f"depth_source must be 'rendered' or 'stereo', got {depth_source!r}")
+    if depth_source == "stereo":
+        from dataclasses import replace
+
+        plan = replace(plan, stereo_baseline_m=0.54)
     if budget_s is None or budget_s >= 0:
         from dataclasses import replace
 
@@ -341,8 +357,8 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
 
     # 1. data
     train_seqs, test_seqs = make_datasets(plan, seed, progress)
-    for seq in test_seqs:
-        write_euroc(seq, out / "data" / seq.name)
+    for seq in test_seqs:  # stereo: no depth0, so dbvio-run computes depth from cam0/cam1 (--depth stereo)
+        write_euroc(seq, out / "data" / seq.name, depth=plan.stereo_baseline_m is None)
     timings["data"] = time.perf_counter() - t0
 
     # 2. training (staged)
@@ -430,6 +446,7 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
         METHOD_LABELS[m]: {s: SequenceScores(v["t_rel_pct"], v["r_rel_deg_per_km"], v["ate_rmse_m"])
                            for s, v in per.items()} for m, per in scores.items()})
     results: dict[str, Any] = {"plan": asdict(plan), "commit": commit, "timings_s": timings,
+                               "depth_source": depth_source,
                                "held_out_sequences": [s.name for s in test_seqs],
                                "training_budget": budget.to_dict() if budget else None,
                                "steps_per_stage": {s.name: s.epochs * (s.steps_per_epoch or 0) for s in cfg.stages},
@@ -464,9 +481,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget-s", type=float, default=-1.0,
                     help="wall-clock budget of the whole demo in s (default: the plan's, 900 for the full demo; "
                          "0 = none, train every configured step)")
+    ap.add_argument("--depth-source", choices=("rendered", "stereo"), default="rendered",
+                    help="DGF depth: rendered (exact) or stereo (SGBM on a rendered right camera, 0.54 m baseline; "
+                         "training and the runtime both use it)")
     args = ap.parse_args(argv)
     budget = None if args.budget_s == 0 else args.budget_s
-    run_demo(args.out, quick=args.quick, seed=args.seed, progress=not args.quiet, argv=argv, budget_s=budget)
+    run_demo(args.out, quick=args.quick, seed=args.seed, progress=not args.quiet, argv=argv, budget_s=budget,
+             depth_source=args.depth_source)
     return 0
 
 

@@ -102,3 +102,34 @@ def test_rig_errors():
     # grey images work as RGB ones do
     gray = np.random.default_rng(0).integers(0, 255, (64, 128), dtype=np.uint8)
     np.testing.assert_array_equal(src(gray, gray), src(np.repeat(gray[..., None], 3, 2), np.repeat(gray[..., None], 3, 2)))
+
+
+def test_synthetic_stereo_depth_sequences_and_the_demo_plan(tmp_path):
+    """make_sequence(stereo_depth=True): load_depth is the runtime's stereo depth (what a model trained
+    for a stereo rig sees), rendered depth stays available; the demo's stereo plan uses it and writes
+    held-out sequences without depth0 so dbvio-run picks stereo."""
+    from dataclasses import replace
+
+    from dbvio_runtime.euroc_reader import EurocSequence
+    from dbvio_train.demo import QUICK, make_datasets
+
+    seq = make_sequence("car", seconds=0.5, height=64, width=128, seed=5, stereo_baseline_m=0.54, stereo_depth=True)
+    cam = seq.camera
+    expect = StereoDepthSource(cam, cam, seq.T_right_left, min_depth_m=1.0)(seq.load_rgb(2), seq.load_right_rgb(2))
+    np.testing.assert_array_equal(seq.load_depth(2), expect)
+    gt = seq.rendered_depth(2)
+    assert not np.array_equal(seq.load_depth(2), gt)
+    ok = (expect > 0) & (gt >= 1) & (gt <= 20)
+    assert np.median(np.abs(expect[ok] - gt[ok]) / gt[ok]) < 0.15
+    with pytest.raises(InputError, match="stereo_baseline_m"):
+        make_sequence("car", seconds=0.5, height=64, width=128, stereo_depth=True)
+    write_euroc(seq, tmp_path / "s", depth=False)
+    reader = EurocSequence.open(tmp_path / "s")
+    assert reader.depth_files is None and reader.right_files is not None
+    plan = replace(QUICK, train_car=1, train_replay=0, test_car=1, train_seconds=1.0, test_seconds=1.0,
+                   stereo_baseline_m=0.54)
+    train, test = make_datasets(plan, progress=False)
+    assert all(s.T_right_left is not None for s in train + test)
+    np.testing.assert_array_equal(train[0].load_depth(1), StereoDepthSource(
+        train[0].camera, train[0].camera, train[0].T_right_left, min_depth_m=1.0)(train[0].load_rgb(1),
+                                                                                   train[0].load_right_rgb(1)))

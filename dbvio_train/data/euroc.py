@@ -15,36 +15,16 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import yaml
 
+from dbvio_runtime.camera import read_euroc_camera
 from dbvio_runtime.errors import DataFormatError
-from dbvio_runtime.geometry import quat_wxyz_to_matrix, se3_from_rt, se3_inverse, so3_exp, so3_log
+from dbvio_runtime.geometry import quat_wxyz_to_matrix, se3_from_rt, so3_exp, so3_log
 
 from .formats import parse_floats, parse_ns, read_depth_file, read_rows, require_dir, require_file
 from .sequence import Sequence
 
 #: frames between two GT samples further apart than this are not interpolated (s)
 MAX_GT_GAP_S = 0.1
-
-
-def read_sensor_yaml(path: Path) -> dict:
-    require_file(path, "sensor.yaml")
-    text = "\n".join(line for line in path.read_text().splitlines() if not line.startswith("%"))  # OpenCV header
-    try:
-        doc = yaml.safe_load(text) or {}
-    except yaml.YAMLError as e:
-        raise DataFormatError(f"invalid YAML: {e}", path) from None
-    return doc
-
-
-def _T_BS(doc: dict, path: Path) -> np.ndarray:
-    try:
-        data = np.asarray(doc["T_BS"]["data"], dtype=np.float64)
-    except (KeyError, TypeError, ValueError):
-        raise DataFormatError("T_BS with 16 'data' values expected", path) from None
-    if data.size != 16 or not np.all(np.isfinite(data)):
-        raise DataFormatError(f"T_BS needs 16 finite values, got {data.size}", path)
-    return data.reshape(4, 4)
 
 
 def _read_image_list(csv: Path) -> tuple[np.ndarray, list[Path]]:
@@ -87,17 +67,10 @@ def load_euroc(seq_dir: str | Path, name: str | None = None, cache_images: bool 
     for p in (cam, imu_dir, gt_dir):
         require_dir(p)
     cam_ts, cam_files = _read_image_list(require_file(cam / "data.csv"))
-    cam_yaml = read_sensor_yaml(cam / "sensor.yaml")
-    T_B_cam = _T_BS(cam_yaml, cam / "sensor.yaml")
-    imu_yaml_path = imu_dir / "sensor.yaml"
-    T_B_imu = _T_BS(read_sensor_yaml(imu_yaml_path), imu_yaml_path) if imu_yaml_path.is_file() else np.eye(4)
-    T_bc = se3_inverse(T_B_imu) @ T_B_cam
-    try:
-        fu, fv, cu, cv = [float(x) for x in cam_yaml["intrinsics"]]
-        w, h = [int(x) for x in cam_yaml["resolution"]]
-    except (KeyError, TypeError, ValueError):
-        raise DataFormatError("needs 'intrinsics: [fu, fv, cu, cv]' and 'resolution: [W, H]'", cam / "sensor.yaml") from None
-    K = np.array([[fu, 0, cu], [0, fv, cv], [0, 0, 1.0]])
+    # the runtime's reader (dbvio-run reads the same files the same way): camera model with its
+    # distortion, T_bc = inv(T_BS_imu) @ T_BS_cam; errors name the file and the key
+    camera, T_bc = read_euroc_camera(require_file(cam / "sensor.yaml", "sensor.yaml"), imu_dir / "sensor.yaml")
+    K, (h, w) = camera.K, camera.size_hw
 
     imu_csv = require_file(imu_dir / "data.csv")
     rows, lines_imu = read_rows(imu_csv, 7, delimiter=",")
@@ -164,4 +137,5 @@ def load_euroc(seq_dir: str | Path, name: str | None = None, cache_images: bool 
     )
     seq.time_origin_ns = t0_ns
     seq.frame_files = frame_files
+    seq.camera = camera  # with its distortion: the manifest's virtual camera (dbvio_train.data.rig)
     return seq

@@ -166,6 +166,7 @@ def make_sequence(
     depth_degradation: DepthDegradation | None = None,
     speed_scale: float = 1.0,
     stereo_baseline_m: float | None = None,
+    stereo_depth: bool = False,
 ) -> SyntheticSequence:
     """One synthetic run (see the module docstring for the presets); frames render lazily.
 
@@ -173,6 +174,10 @@ def make_sequence(
 
     ``stereo_baseline_m``: also render a right camera (same intrinsics, ``baseline`` metres along
     the left camera's x axis, rectified): ``seq.load_right_rgb(i)``, ``seq.T_right_left``.
+    ``stereo_depth`` (needs ``stereo_baseline_m``): ``load_depth`` is the runtime's stereo depth
+    (:class:`dbvio_runtime.stereo.StereoDepthSource` on the rendered pair) instead of the rendered
+    depth, so a model trains on the depth it will get from a stereo rig; ``seq.rendered_depth(i)``
+    keeps the exact one.
 
     ``depth_degradation`` (default none: exact metric depth) degrades every depth map from
     ``seed`` and the frame index (:mod:`.depth_degrade`); ``seq.depth_scale`` is its factor.
@@ -222,6 +227,21 @@ def make_sequence(
             right_cache[i] = render_frame(scene, T_wc[i] @ T_lr, K, height, width, float(gains[i]))[0]
         return right_cache[i]
 
+    if stereo_depth and (T_rl is None or depth_degradation is not None):
+        raise InputError("stereo_depth needs stereo_baseline_m and no depth_degradation")
+    stereo_cache: dict[int, NDArray] = {}
+    stereo_src: list = []
+
+    def stereo(i: int) -> NDArray:
+        if i not in stereo_cache:
+            if not stereo_src:
+                from dbvio_runtime.stereo import StereoDepthSource
+
+                cam = seq.camera
+                stereo_src.append(StereoDepthSource(cam, cam, T_rl, min_depth_m=1.0))
+            stereo_cache[i] = stereo_src[0](render(i)[0], render_right(i))
+        return stereo_cache[i]
+
     seq = SyntheticSequence(
         name=name or f"{preset}_s{seed}",
         times_s=times,
@@ -231,7 +251,7 @@ def make_sequence(
         K=K,
         image_size=(height, width),
         rgb_loader=lambda i: render(i)[0],
-        depth_loader=lambda i: render(i)[1],
+        depth_loader=stereo if stereo_depth else (lambda i: render(i)[1]),
         cache_images=False,  # the renderer's own cache holds both
     )
     seq.trajectory, seq.scene = traj, scene
@@ -239,5 +259,6 @@ def make_sequence(
     seq.frame_rate_hz, seq.imu_rate_hz, seq.preset, seq.replay_start_s = fps, fps * kpf, preset, replay_start
     if T_rl is not None:
         seq.T_right_left, seq.load_right_rgb = T_rl, render_right
+    seq.rendered_depth = lambda i: render(i)[1]
     seq.depth_scale = 1.0 if depth_degradation is None else sequence_depth_scale(depth_degradation, seed)
     return seq

@@ -50,8 +50,12 @@ def _camera_yaml(seq: Sequence, T_BS: np.ndarray) -> str:
             + "distortion_model: radial-tangential\ndistortion_coefficients: [0.0, 0.0, 0.0, 0.0]\n")
 
 
-def write_euroc(seq: Sequence, out_dir: str | Path, time_offset_s: float = 0.0, progress: bool = False) -> Path:
-    """Write ``seq`` under ``out_dir/mav0`` (and ``cam1`` when it is stereo); returns ``out_dir``."""
+def write_euroc(seq: Sequence, out_dir: str | Path, time_offset_s: float = 0.0, progress: bool = False,
+                depth: bool = True) -> Path:
+    """Write ``seq`` under ``out_dir/mav0`` (and ``cam1`` when it is stereo); returns ``out_dir``.
+
+    ``depth=False`` leaves ``depth0`` out (a stereo rig's recording: depth comes from cam0/cam1).
+    """
     out = Path(out_dir)
     mav = out / "mav0"
     cam, dep, imu_dir, gt = mav / "cam0", mav / "depth0", mav / "imu0", mav / "state_groundtruth_estimate0"
@@ -63,7 +67,7 @@ def write_euroc(seq: Sequence, out_dir: str | Path, time_offset_s: float = 0.0, 
         from tqdm import tqdm
 
         rng = tqdm(rng, desc=f"write {seq.name}", unit="frame", leave=False)
-    has_depth = seq.has_depth
+    has_depth = seq.has_depth and depth
     if has_depth:
         (dep / "data").mkdir(parents=True, exist_ok=True)
     right = getattr(seq, "load_right_rgb", None)
