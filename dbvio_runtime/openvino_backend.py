@@ -6,15 +6,21 @@ batch axis to the runtime's batch 1 (static shapes let the CPU plugin pick its k
 once), checks the inputs and outputs against the manifest and compiles the graph for ``"CPU"`` with
 
 * ``INFERENCE_PRECISION_HINT`` f32: on AMX / ``avx512_bf16`` CPUs OpenVINO would otherwise run
-  fp32 graphs in bf16 (outputs off by ~1e-2 relative, not the fp32 graph the manifest
-  describes).  A QDQ int8 graph still runs OpenVINO's own int8 kernels: its
-  Quantize/Dequantize pairs are folded into int8 convolutions whatever the hint;
+  fp32 graphs in bf16 (its default there: the tiny test encoder's output off by 1.5 % of its
+  scale, not the fp32 graph the manifest describes).  A QDQ int8 graph still runs OpenVINO's
+  own int8 kernels: its Quantize/Dequantize pairs around a ``Conv`` become a u8 x i8
+  convolution whatever the hint.  The int8 folder's *dynamic* products
+  (``DynamicQuantizeLinear`` + ``MatMulInteger``: fusion projection, inertial encoders, LSTM
+  branches) are not fused: OpenVINO runs them as fp32 ``FullyConnected`` on the converted
+  integers plus the quantisation's min/max/round ops, exact but slower than onnxruntime;
 * ``INFERENCE_NUM_THREADS = threads`` (None: OpenVINO's default, every core), one stream,
   the latency hint;
 * CPU pinning **off**: the runtime runs two one-thread graphs side by side from two Python
-  threads (:mod:`dbvio_runtime.schedule`); pinned, each compiled model binds its worker to a
-  core it picks alone, without knowing about the other model, so both can land on the same
-  core (``benchmarks/run.py`` times the encoders side by side).
+  threads (:mod:`dbvio_runtime.schedule`).  A one-thread OpenVINO graph runs in the thread
+  that calls it, and pinned, OpenVINO binds *that* thread to a core it picks per compiled
+  model, without knowing about the other one: on the 2-core VM both encoders' calling threads
+  ran on core 0 while they ran (each got ~50 % of a core; unpinned, ~92 % each on cores 0
+  and 1; OpenVINO restores the thread's affinity when the call returns).
 
 openvino is an optional extra (``pip install dbvio-runtime[openvino]``) and is imported only
 when a session is built.  Errors are the runtime's own: :class:`OpenVinoNotInstalledError`

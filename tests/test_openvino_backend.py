@@ -17,6 +17,7 @@ import json
 import os
 import sys
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -171,26 +172,43 @@ def test_concurrent_calls_on_one_session_give_the_same_outputs(fp32):
 
 @pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="thread affinity is Linux-only")
 def test_side_by_side_sessions_leave_the_calling_threads_free(fp32):
-    """CPU pinning is off: a one-thread OpenVINO graph runs in the calling thread, and pinned,
-    OpenVINO binds that thread to a core it picks per model -- on this 2-core VM both encoders'
-    threads ended up on core 0 (half the throughput each).  Unpinned, the OS spreads them."""
+    """CPU pinning is off: a one-thread OpenVINO graph runs in the thread that calls it, and
+    pinned, OpenVINO binds that thread, during the call, to a core it picks per model -- on the
+    2-core VM both encoders' threads ran on core 0.  The threads' affinity is sampled *while*
+    they run (OpenVINO restores it afterwards); with ``ENABLE_CPU_PINNING`` on, this sampler
+    sees ``{0}`` (checked by hand)."""
     allowed = os.sched_getaffinity(0)
     chain = {g.name: feeds for g, feeds, _ in _chain_inputs(fp32)}
     sessions = {n: open_openvino_graph(fp32, fp32.graph(n), threads=1) for n in ("rgb_encoder", "depth_encoder")}
-    seen: dict[str, set] = {}
+    tids: list[int] = []
+    done = threading.Event()
+    samples: list[set] = []
 
     def worker(name: str) -> None:
-        for _ in range(10):
+        tids.append(threading.get_native_id())
+        for _ in range(100):
             sessions[name].run(chain[name])
-        seen[name] = os.sched_getaffinity(0)
+
+    def sampler() -> None:
+        while not done.is_set():
+            for tid in list(tids):
+                try:
+                    samples.append(os.sched_getaffinity(tid))
+                except OSError:  # the worker has just exited
+                    pass
+            time.sleep(0.0002)
 
     threads = [threading.Thread(target=worker, args=(n,)) for n in sessions]
+    probe = threading.Thread(target=sampler)
+    probe.start()
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    assert seen == {n: allowed for n in sessions}
-    assert os.sched_getaffinity(0) == allowed
+    done.set()
+    probe.join()
+    assert len(samples) > 10
+    assert all(a == allowed for a in samples), {frozenset(a) for a in samples}
 
 
 @pytest.mark.parametrize("change", ["input_name", "output_name", "input_shape", "output_shape", "dtype", "extra"])
