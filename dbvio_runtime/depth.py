@@ -9,10 +9,12 @@ the manifest's normalised inverse depth ``d_min / clip(d, d_min, d_max)`` in ``(
 Presets (:data:`PRESETS`) describe a depth network's input and output:
 
 * ``depth_anything_v2`` -- 518 x 518 input, ImageNet mean/std on ``x/255``, output
-  **relative inverse depth** (affine-invariant disparity).  Its scale is unknown, so the
-  policy is per frame: divide by the frame's 99th-percentile disparity and clip to [0, 1]
-  -- the nearest structure maps to ~1 as near metric depth does, the background to ~0.
-  It is an approximation: a model trained on metric depth sees a different distribution.
+  **relative inverse depth** (affine-invariant disparity).  Its scale is unknown, so it is
+  fixed per frame.  When the manifest records the training inputs' median
+  (``DepthNormalisation.train_median_input``), the frame's disparity is scaled so that its
+  median is that one (the network sees the distribution it was trained on: before, one scene
+  gave 0.047 in training and 0.29 through the preset); otherwise (older models) it is divided
+  by the frame's 99th-percentile disparity.  Either way the result is clipped to [0, 1].
 * ``metric3d`` -- Metric3D-style metric depth: 616 x 1064 input, ImageNet mean/std on the
   0..255 scale (the same numbers / 255), output metres for a canonical focal length of
   1000 px; ``focal_px`` of the real camera rescales it (``depth * focal_px / 1000``).
@@ -88,8 +90,14 @@ def depth_network_output_to_input(
             out = out * np.float32(preset.focal_px / preset.canonical_focal_px)
         return preprocess_depth(out, height, width, norm)
     disp = np.where(np.isfinite(out) & (out > 0), out, 0.0).astype(np.float32)
-    ref = float(np.percentile(disp, preset.relative_percentile)) if disp.size else 0.0
-    inv = np.clip(disp / ref, 0.0, 1.0).astype(np.float32) if ref > 0 else np.zeros_like(disp)
+    valid = disp[disp > 0]
+    if norm.train_median_input is not None:  # match the training distribution's median
+        med = float(np.median(valid)) if valid.size else 0.0
+        scale = norm.train_median_input / med if med > 0 else 0.0
+    else:
+        ref = float(np.percentile(disp, preset.relative_percentile)) if disp.size else 0.0
+        scale = 1.0 / ref if ref > 0 else 0.0
+    inv = np.clip(disp * np.float32(scale), 0.0, 1.0).astype(np.float32)
     return np.ascontiguousarray(_resize(inv, height, width)[None])
 
 

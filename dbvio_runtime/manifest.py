@@ -384,6 +384,10 @@ def parse_manifest(doc: Any, root: Path) -> Manifest:
     dmax = float(_req(dn, "max_depth_m", (int, float), "preprocessing.depth_normalisation"))
     if not (0 < dmin < dmax < math.inf):
         raise ManifestError(f"manifest: depth normalisation needs 0 < min_depth_m < max_depth_m, got {dmin}, {dmax}")
+    dmed = dn.get("train_median_input")
+    if dmed is not None and (not _is_number(dmed) or not 0 < dmed <= 1):
+        raise ManifestError(f"manifest: preprocessing.depth_normalisation.train_median_input must be in (0, 1], "
+                            f"got {dmed!r}")
     depth_source = _req(pre, "depth_source", str, "preprocessing")
     if depth_source not in ("required", "none"):
         raise ManifestError(f"manifest: preprocessing.depth_source must be 'required' or 'none', got {depth_source!r}")
@@ -423,7 +427,7 @@ def parse_manifest(doc: Any, root: Path) -> Manifest:
         pose_outputs=pose_outputs,
         input_height=size[0],
         input_width=size[1],
-        depth_normalisation=DepthNormalisation(min_depth_m=dmin, max_depth_m=dmax),
+        depth_normalisation=DepthNormalisation(min_depth_m=dmin, max_depth_m=dmax, train_median_input=dmed),
         depth_required=depth_source == "required",
         imu_samples=k1,
         imu_rate_hint_hz=None if rate is None else float(rate),

@@ -16,7 +16,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -37,14 +37,25 @@ class DepthNormalisation:
 
     min_depth_m: float = 0.5
     max_depth_m: float = 100.0
+    #: median of the valid (non-zero) normalised inputs over the training frames, recorded by training
+    #: (``dbvio_train.data.rig``): a relative-depth network's output has no scale, so the runtime
+    #: scales it to this median (see :mod:`dbvio_runtime.depth`).  A statistic of the data, not of
+    #: the formula: it does not take part in equality.
+    train_median_input: float | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         lo, hi = float(self.min_depth_m), float(self.max_depth_m)
         if not (0 < lo < hi < float("inf")):
             raise InputError(f"depth normalisation needs 0 < min_depth_m < max_depth_m, got {lo}, {hi}")
+        m = self.train_median_input
+        if m is not None and not (isinstance(m, (int, float)) and 0 < float(m) <= 1):
+            raise InputError(f"train_median_input must be in (0, 1], got {m!r}")
 
     def to_dict(self) -> dict[str, float]:
-        return {"min_depth_m": float(self.min_depth_m), "max_depth_m": float(self.max_depth_m)}
+        d = {"min_depth_m": float(self.min_depth_m), "max_depth_m": float(self.max_depth_m)}
+        if self.train_median_input is not None:
+            d["train_median_input"] = float(self.train_median_input)
+        return d
 
     def inverse(self, depth_m: NDArray[np.floating]) -> NDArray[np.float32]:
         """Metres -> normalised inverse depth ``d_min / clip(d, d_min, d_max)``; holes -> 0."""

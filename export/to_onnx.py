@@ -230,7 +230,7 @@ def _manifest_doc(model: Any, graphs: list[dict], pieces: list[GraphPiece], meta
             "rgb_normalisation": {"scale": RGB_SCALE, "offset": RGB_OFFSET, "formula": "x / 255 - 0.5"},
             "resize": "cv2.INTER_AREA",
             "pair_layout": "channels [frame t-1, frame t]",
-            "depth_normalisation": {"min_depth_m": depth_norm.min_depth_m, "max_depth_m": depth_norm.max_depth_m,
+            "depth_normalisation": {**depth_norm.to_dict(),
                                     "formula": "min_depth_m / clip(depth_m, min, max); holes -> 0"},
             "depth_source": "required" if cfg.use_dgf else "none",
             # the camera the network learned to see (K at the input size) and the frame interval its
@@ -289,6 +289,9 @@ def export_model(model: Any, out_dir: str | Path, meta: dict[str, Any] | None = 
         dn = meta.get("depth_normalisation")
         if dn and DepthNormalisation(float(dn["min_depth_m"]), float(dn["max_depth_m"])) != depth_norm:
             raise ValueError(f"meta depth_normalisation {dn} disagrees with the model's own {depth_norm}")
+        if dn and dn.get("train_median_input") is not None:  # the training data's statistic (rig_meta)
+            depth_norm = DepthNormalisation(depth_norm.min_depth_m, depth_norm.max_depth_m,
+                                            float(dn["train_median_input"]))
         rate = meta.get("imu_rate_hz")
         doc = _manifest_doc(model, graphs, pieces, meta, T_bc, depth_norm, "fp32", rate)
         if torchscript:

@@ -330,3 +330,29 @@ def test_stereo_and_camchain_run_torch_free(model_dir, tmp_path):
     assert "LEAKED []" in proc.stdout
     ref = run_sequence(model_dir, seq_dir, threads=1, quiet=True, depth="stereo", camchain=chain).trajectory[1]
     np.testing.assert_allclose(read_tum(out).T_world_cam, ref, atol=1e-6)
+
+
+def test_relative_depth_is_scaled_to_the_training_distribution(model_dir, train_seq):
+    """The issue's mismatch: a relative-depth network's output reached the network at ~6x the
+    training inputs' median (p99 policy).  With the manifest's training median it arrives there."""
+    from dbvio_runtime.depth import depth_network_output_to_input, get_preset
+    from dbvio_runtime.manifest import Manifest
+    from dbvio_runtime.preprocess import preprocess_depth
+
+    norm = Manifest.load(model_dir).depth_normalisation
+    cfg_norm = DepthNormalisation(0.7, 60.0)
+    assert norm == cfg_norm  # the statistic does not change the formula
+    expect = float(np.median(np.concatenate([
+        (lambda d: d[d > 0])(preprocess_depth(train_seq.load_depth(i), H, W, cfg_norm))
+        for i in np.linspace(0, len(train_seq) - 1, min(24, len(train_seq))).round().astype(int)])))
+    assert norm.train_median_input == pytest.approx(expect, rel=1e-6)
+    # a perfect relative network: disparity proportional to 1/depth, at an arbitrary scale
+    gt = train_seq.load_depth(3)
+    disp = np.where(gt > 0, 37.0 / np.maximum(gt, 1e-3), 0.0).astype(np.float32)
+    preset = get_preset("depth_anything_v2")
+    scaled = depth_network_output_to_input(disp[None, None], preset, H, W, norm)
+    old = depth_network_output_to_input(disp[None, None], preset, H, W, cfg_norm)  # no statistic: p99
+    truth = preprocess_depth(gt, H, W, cfg_norm)
+    med = lambda a: float(np.median(a[a > 0]))  # noqa: E731
+    assert med(scaled) == pytest.approx(norm.train_median_input, rel=0.1)
+    assert abs(med(scaled) / med(truth) - 1) < 0.35 < med(old) / med(truth) - 1

@@ -21,6 +21,25 @@ from dbvio_runtime.preprocess import DepthNormalisation
 
 #: relative spread of the frame intervals (between sequences) still recorded as one interval
 FRAME_INTERVAL_TOLERANCE = 0.02
+#: frames sampled (evenly over all sequences) for the training depth inputs' median
+MEDIAN_SAMPLE_FRAMES = 24
+
+
+def depth_input_median(sequences: TypingSequence[Any], height: int, width: int, norm: DepthNormalisation,
+                       n_frames: int = MEDIAN_SAMPLE_FRAMES) -> float | None:
+    """Median of the valid normalised depth inputs over ``n_frames`` frames picked evenly (None: no depth)."""
+    from dbvio_runtime.preprocess import preprocess_depth
+
+    picks = [(s, i) for s in sequences if getattr(s, "has_depth", False) for i in range(len(s))]
+    if not picks:
+        return None
+    vals = []
+    for k in np.linspace(0, len(picks) - 1, min(n_frames, len(picks))).round().astype(int):
+        s, i = picks[k]
+        d = preprocess_depth(s.load_depth(i), height, width, norm)
+        vals.append(d[d > 0])
+    v = np.concatenate(vals)
+    return float(np.median(v)) if v.size else None
 
 
 def sequence_camera(seq: Any) -> CameraModel:
@@ -33,7 +52,9 @@ def rig_meta(sequences: TypingSequence[Any], height: int, width: int,
              depth_norm: DepthNormalisation) -> dict[str, Any]:
     """Manifest fields of the training data: ``T_body_cam``, ``imu_rate_hz``, ``camera`` (the
     virtual camera at the network input size), ``frame_interval_s``, ``depth_normalisation``."""
-    out: dict[str, Any] = {"depth_normalisation": depth_norm.to_dict()}
+    median = depth_input_median(sequences, height, width, depth_norm)
+    out: dict[str, Any] = {"depth_normalisation": DepthNormalisation(depth_norm.min_depth_m, depth_norm.max_depth_m,
+                                                                     median).to_dict()}
     rigs = [np.asarray(s.T_bc, dtype=np.float64) for s in sequences if getattr(s, "T_bc", None) is not None]
     if rigs and all(np.allclose(r, rigs[0], atol=1e-12) for r in rigs):
         out["T_body_cam"] = rigs[0].tolist()
