@@ -356,3 +356,33 @@ def test_relative_depth_is_scaled_to_the_training_distribution(model_dir, train_
     med = lambda a: float(np.median(a[a > 0]))  # noqa: E731
     assert med(scaled) == pytest.approx(norm.train_median_input, rel=0.1)
     assert abs(med(scaled) / med(truth) - 1) < 0.35 < med(old) / med(truth) - 1
+
+
+def test_camera_remap_benchmark_runs(model_dir, tmp_path):
+    """benchmarks/camera_remap.py on a tiny model and a short drive: the three runs give finite
+    scores, and the real camera's frames written to disk are what its remap expects."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from benchmarks.camera_remap import real_camera, run
+    from dbvio_runtime.euroc_reader import EurocSequence
+    from dbvio_runtime.manifest import Manifest
+
+    res = run(model_dir, [1001], seconds=3.0, lengths=(5.0, 10.0), work=tmp_path, threads=1)
+    for label in ("training_camera", "real_remapped", "real_resized"):
+        assert np.isfinite(res["mean"][label]["ate_rmse_m"])
+    real = real_camera(Manifest.load(model_dir).camera)
+    rig = euroc_rig(tmp_path / "car_s1001_real_camera")
+    assert rig.camera == real and rig.camera.distortion == "radtan"
+    frame = EurocSequence.open(tmp_path / "car_s1001_real_camera").load_rgb(0)
+    assert frame.shape[:2] == real.size_hw and frame.std() > 10
+    # the remapped real frame resembles the training camera's frame (same view), the resized one less so
+    train_frame = EurocSequence.open(tmp_path / "car_s1001_train_camera").load_rgb(0).astype(np.float32)
+    remapped = CameraRemap(real, Manifest.load(model_dir).camera).frame(frame)
+    import cv2
+
+    small = cv2.resize(remapped, (W * 2, H * 2), interpolation=cv2.INTER_AREA)
+    small = cv2.resize(small, (train_frame.shape[1], train_frame.shape[0]), interpolation=cv2.INTER_AREA)
+    resized = cv2.resize(frame, (train_frame.shape[1], train_frame.shape[0]), interpolation=cv2.INTER_AREA)
+    assert np.abs(small - train_frame).mean() < 0.6 * np.abs(resized.astype(np.float32) - train_frame).mean()

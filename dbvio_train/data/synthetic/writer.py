@@ -43,11 +43,14 @@ def _camera_yaml(seq: Sequence, T_BS: np.ndarray) -> str:
     cam = getattr(seq, "camera", None)
     K = cam.K if cam is not None else seq.K
     h, w = seq.image_size
-    return ("sensor_type: camera\ncomment: dbvio synthetic camera (pinhole, no distortion), RGB PNG\n"
+    model = {"none": "radial-tangential", "radtan": "radial-tangential", "equidistant": "equidistant"}[
+        cam.distortion if cam is not None else "none"]
+    coeffs = list(cam.coeffs) if cam is not None and cam.coeffs else [0.0, 0.0, 0.0, 0.0]
+    return ("sensor_type: camera\ncomment: dbvio synthetic camera, RGB PNG\n"
             + _yaml_matrix(T_BS)
             + f"rate_hz: {1.0 / np.median(np.diff(seq.times_s)):.6g}\nresolution: [{w}, {h}]\ncamera_model: pinhole\n"
             + f"intrinsics: [{K[0, 0]:.12g}, {K[1, 1]:.12g}, {K[0, 2]:.12g}, {K[1, 2]:.12g}]\n"
-            + "distortion_model: radial-tangential\ndistortion_coefficients: [0.0, 0.0, 0.0, 0.0]\n")
+            + f"distortion_model: {model}\ndistortion_coefficients: [{', '.join(f'{c:.12g}' for c in coeffs)}]\n")
 
 
 def write_euroc(seq: Sequence, out_dir: str | Path, time_offset_s: float = 0.0, progress: bool = False,
