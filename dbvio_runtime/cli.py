@@ -164,6 +164,17 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
              "rig's T_body_cam from the manifest")
     odo = Odometer.from_dir(model_dir, threads=threads, depth_source=depth_source, camera=camera,
                             T_body_cam=rig.T_body_cam, time_offset_s=rig.time_offset_s)
+    if depth_source is not None and depth_source.preset.canonical_focal_px is not None and focal_px is None:
+        # a metric preset needs the focal length of the frames it gets: the remapped (virtual) camera's
+        # when the odometer remaps, else the sequence camera's; --focal-px overrides
+        from dataclasses import replace
+
+        remap = getattr(odo, "_remap", None)
+        f = remap.output.fx if remap is not None else (rig.camera.fx if rig.camera is not None else None)
+        if f is None:
+            note("metric depth preset without a focal length (no calibration, no --focal-px): depth is not rescaled")
+        else:
+            depth_source.preset = replace(depth_source.preset, focal_px=float(f))
     every = decimation_factor(seq.frame_times_ns * 1e-9, manifest.frame_interval_s) if match_rate else 1
     if every > 1:
         note(f"the camera runs {every}x the model's training rate: every {every}th frame is used")

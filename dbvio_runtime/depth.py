@@ -17,7 +17,14 @@ Presets (:data:`PRESETS`) describe a depth network's input and output:
   by the frame's 99th-percentile disparity.  Either way the result is clipped to [0, 1].
 * ``metric3d`` -- Metric3D-style metric depth: 616 x 1064 input, ImageNet mean/std on the
   0..255 scale (the same numbers / 255), output metres for a canonical focal length of
-  1000 px; ``focal_px`` of the real camera rescales it (``depth * focal_px / 1000``).
+  1000 px; ``focal_px`` of the frame's camera rescales it (``depth * focal_px * s / 1000``, s the
+  letterbox scale: the focal length the network saw).
+
+Aspect ratio (``DepthPreset.keep_aspect``, on by default): the frame is resized by one factor
+``s = min(h_in / H, w_in / W)`` to fit the network's input and padded (with the mean colour, 0
+after normalisation) to its size, centred; the output's padded border is cropped before it is
+resized to the odometer's input.  Stretching instead would show the network squashed geometry
+(a 2:1 frame in a 1:1 input).  ``keep_aspect=False`` restores the stretch.
 
 A preset is a frozen dataclass: build your own for another network.
 """
@@ -53,6 +60,8 @@ class DepthPreset:
     #: metric outputs: depth_m = raw * focal_px / canonical_focal_px (None: no focal rescaling)
     canonical_focal_px: float | None = None
     focal_px: float | None = None
+    #: letterbox (resize by one factor, pad) instead of stretching to the input size
+    keep_aspect: bool = True
 
 
 PRESETS: dict[str, DepthPreset] = {
@@ -70,24 +79,50 @@ def get_preset(preset: str | DepthPreset, **overrides: object) -> DepthPreset:
     return replace(preset, **overrides) if overrides else preset
 
 
+def letterbox(frame_hw: tuple[int, int], preset: DepthPreset) -> tuple[int, int, int, int, float]:
+    """``(h, w, top, left, s)``: where the frame lands inside the network input (scale ``s``)."""
+    H, W = int(frame_hw[0]), int(frame_hw[1])
+    if not preset.keep_aspect:
+        return preset.input_height, preset.input_width, 0, 0, preset.input_width / W
+    s = min(preset.input_height / H, preset.input_width / W)
+    h, w = min(max(int(round(H * s)), 1), preset.input_height), min(max(int(round(W * s)), 1), preset.input_width)
+    return h, w, (preset.input_height - h) // 2, (preset.input_width - w) // 2, s
+
+
 def depth_network_input(frame: NDArray[np.uint8], preset: DepthPreset) -> NDArray[np.float32]:
-    """``uint8 (H, W, 3) RGB -> float32 (1, 3, h, w)`` for the depth network."""
-    a = _resize(check_rgb_frame(frame), preset.input_height, preset.input_width).astype(np.float32)
+    """``uint8 (H, W, 3) RGB -> float32 (1, 3, h_in, w_in)`` for the depth network (letterboxed, see above)."""
+    f = check_rgb_frame(frame)
+    h, w, top, left, _ = letterbox(f.shape[:2], preset)
+    a = _resize(f, h, w).astype(np.float32)
     a *= np.float32(1.0 / 255.0)
     a -= np.asarray(preset.mean, dtype=np.float32)
     a /= np.asarray(preset.std, dtype=np.float32)
-    return np.ascontiguousarray(a.transpose(2, 0, 1)[None])
+    out = np.zeros((3, preset.input_height, preset.input_width), dtype=np.float32)
+    out[:, top:top + h, left:left + w] = a.transpose(2, 0, 1)
+    return np.ascontiguousarray(out[None])
 
 
 def depth_network_output_to_input(
-    raw: NDArray[np.floating], preset: DepthPreset, height: int, width: int, norm: DepthNormalisation
+    raw: NDArray[np.floating], preset: DepthPreset, height: int, width: int, norm: DepthNormalisation,
+    frame_hw: tuple[int, int] | None = None,
 ) -> NDArray[np.float32]:
-    """The depth network's output ``(h', w')`` -> the odometer's ``(1, height, width)`` depth input."""
+    """The depth network's output ``(h', w')`` -> the odometer's ``(1, height, width)`` depth input.
+
+    ``frame_hw``: the frame's size, to crop the letterbox padding (required with ``keep_aspect``).
+    """
     out = np.asarray(raw, dtype=np.float32)
     out = out.reshape(out.shape[-2], out.shape[-1])
+    s = 1.0
+    if preset.keep_aspect:
+        if frame_hw is None:
+            raise InputError(f"preset {preset.name!r} letterboxes (keep_aspect): pass frame_hw to crop its padding")
+        h, w, top, left, s = letterbox(frame_hw, preset)
+        fy, fx = out.shape[0] / preset.input_height, out.shape[1] / preset.input_width
+        r0, c0 = int(round(top * fy)), int(round(left * fx))
+        out = out[r0:r0 + max(int(round(h * fy)), 1), c0:c0 + max(int(round(w * fx)), 1)]
     if preset.output == "metric_depth_m":
         if preset.canonical_focal_px is not None and preset.focal_px is not None:
-            out = out * np.float32(preset.focal_px / preset.canonical_focal_px)
+            out = out * np.float32(preset.focal_px * (s if preset.keep_aspect else 1.0) / preset.canonical_focal_px)
         return preprocess_depth(out, height, width, norm)
     disp = np.where(np.isfinite(out) & (out > 0), out, 0.0).astype(np.float32)
     valid = disp[disp > 0]
@@ -136,4 +171,4 @@ class OnnxDepthSource:
         """Frame -> ``(1, height, width)`` normalised inverse depth (pure: no state)."""
         x = depth_network_input(frame, self.preset)
         raw = self.session.run([self.output_name], {self.input_name: x})[0]
-        return depth_network_output_to_input(raw, self.preset, height, width, norm)
+        return depth_network_output_to_input(raw, self.preset, height, width, norm, np.shape(frame)[:2])

@@ -52,7 +52,7 @@ def depth_net(tmp_path_factory):
 def _torch_depth_input(net, frame, preset, h, w, norm):
     with torch.no_grad():
         raw = net(torch.from_numpy(depth_network_input(frame, preset))).numpy()
-    return depth_network_output_to_input(raw, preset, h, w, norm)
+    return depth_network_output_to_input(raw, preset, h, w, norm, frame.shape[:2])
 
 
 def test_onnx_depth_source_matches_the_torch_network(depth_net):
@@ -85,7 +85,7 @@ def test_odometer_runs_the_depth_network_and_matches_torch(full, depth_net):
 
 
 def test_relative_inverse_depth_policy():
-    preset = get_preset("depth_anything_v2")
+    preset = get_preset("depth_anything_v2", keep_aspect=False)  # the output as is (letterbox: test_runtime_rig)
     rng = np.random.default_rng(0)
     disp = rng.random((50, 60)).astype(np.float32) * 40.0
     disp[0, 0] = np.nan
@@ -100,13 +100,13 @@ def test_relative_inverse_depth_policy():
 def test_presets_and_metric_focal_rescaling():
     da = get_preset("depth_anything_v2")
     assert (da.input_height, da.input_width, da.mean, da.output) == (518, 518, IMAGENET_MEAN, "relative_inverse_depth")
-    m3 = get_preset("metric3d", focal_px=500.0)
+    m3 = get_preset("metric3d", focal_px=500.0, keep_aspect=False)
     assert m3.output == "metric_depth_m" and m3.canonical_focal_px == 1000.0
     raw = np.linspace(1.0, 30.0, 40 * 60, dtype=np.float32).reshape(40, 60)
     norm = DepthNormalisation()
     np.testing.assert_allclose(depth_network_output_to_input(raw, m3, 20, 30, norm),
                                preprocess_depth(raw * 0.5, 20, 30, norm), rtol=1e-6)
-    x = depth_network_input(np.full((30, 40, 3), 255, np.uint8), da)
+    x = depth_network_input(np.full((30, 40, 3), 255, np.uint8), get_preset("depth_anything_v2", keep_aspect=False))
     assert x.shape == (1, 3, 518, 518)
     np.testing.assert_allclose(x[0, :, 0, 0], (1.0 - np.array(IMAGENET_MEAN)) / np.array(da.std), rtol=1e-6)
     with pytest.raises(InputError):

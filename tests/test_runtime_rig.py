@@ -386,3 +386,59 @@ def test_camera_remap_benchmark_runs(model_dir, tmp_path):
     small = cv2.resize(small, (train_frame.shape[1], train_frame.shape[0]), interpolation=cv2.INTER_AREA)
     resized = cv2.resize(frame, (train_frame.shape[1], train_frame.shape[0]), interpolation=cv2.INTER_AREA)
     assert np.abs(small - train_frame).mean() < 0.6 * np.abs(resized.astype(np.float32) - train_frame).mean()
+
+
+def test_depth_presets_keep_the_aspect_ratio():
+    """A 2:1 frame goes into Depth Anything's 1:1 input letterboxed (one scale, centred, mean-colour
+    padding) and the padding is cropped from the output; Metric3D's focal is the one the net saw."""
+    from dbvio_runtime.depth import depth_network_input, depth_network_output_to_input, get_preset, letterbox
+    from dbvio_runtime.preprocess import preprocess_depth
+
+    da = get_preset("depth_anything_v2")
+    frame = np.zeros((100, 200, 3), np.uint8)
+    frame[:, :100] = 255  # left half white: a stretch would keep it in the left half too, but at 2.59x height
+    assert letterbox(frame.shape[:2], da) == (259, 518, 129, 0, 2.59)
+    x = depth_network_input(frame, da)
+    assert x.shape == (1, 3, 518, 518)
+    np.testing.assert_array_equal(x[0, :, :129], 0.0)  # padding: the mean colour
+    np.testing.assert_array_equal(x[0, :, 129 + 259:], 0.0)
+    white = (1.0 - np.array(IMAGENET_MEAN_)) / np.array(da.std)
+    np.testing.assert_allclose(x[0, :, 200, 10], white, rtol=1e-6)
+    # a network output at half the input size: the padded rows are cropped before resizing
+    out = np.full((259, 259), 0.0, np.float32)
+    out[64:64 + 130] = 4.0  # the content rows; padding rows hold 0 ("invalid")
+    got = depth_network_output_to_input(out[None, None], da, 16, 32, DepthNormalisation(), frame.shape[:2])
+    assert got.shape == (1, 16, 32) and np.all(got > 0)  # no padding leaked into the input
+    with pytest.raises(InputError, match="frame_hw"):
+        depth_network_output_to_input(out[None, None], da, 16, 32, DepthNormalisation())
+    m3 = get_preset("metric3d", focal_px=400.0)
+    h, w, top, left, s = letterbox((100, 200), m3)
+    raw = np.full((616, 1064), 10.0, np.float32)
+    d = depth_network_output_to_input(raw, m3, 16, 32, DepthNormalisation(), (100, 200))
+    np.testing.assert_allclose(d, preprocess_depth(np.full((16, 32), 10.0 * 400.0 * s / 1000.0, np.float32), 16, 32,
+                                                   DepthNormalisation()), rtol=1e-6)
+
+
+IMAGENET_MEAN_ = (0.485, 0.456, 0.406)
+
+
+@pytest.mark.filterwarnings("ignore:You are using the legacy TorchScript-based ONNX export")
+def test_dbvio_run_onnx_depth_with_focal_length(model_dir, tmp_path):
+    """--depth onnx:PATH:metric3d: --focal-px reaches the preset; without it the focal length of the
+    frames the network gets (the remapped camera's) is used."""
+    from test_runtime_depth import TinyDepthNet
+
+    torch.manual_seed(0)
+    path = tmp_path / "metric.onnx"
+    with torch_threads(1):
+        torch.onnx.export(TinyDepthNet().eval(), (torch.randn(1, 3, 616, 1064),), str(path), dynamo=False,
+                          input_names=["image"], output_names=["depth"], opset_version=18)
+    seq = make_sequence("car", seconds=0.5, height=64, width=128, seed=3)
+    d = _write(seq, tmp_path / "mono", drop=("depth0",))
+    odo = run_sequence(model_dir, d, threads=1, quiet=True, depth=f"onnx:{path}:metric3d", focal_px=500.0)
+    assert odo.depth_source.preset.name == "metric3d" and odo.depth_source.preset.focal_px == 500.0
+    assert len(odo.trajectory[0]) == len(seq)
+    odo = run_sequence(model_dir, d, threads=1, quiet=True, depth=f"onnx:{path}:metric3d")
+    assert odo.depth_source.preset.focal_px == pytest.approx(odo._remap.output.fx)
+    assert run_main([str(model_dir), str(d), "--out", str(tmp_path / "t.txt"), "--quiet", "--depth",
+                     f"onnx:{path}:metric3d", "--focal-px", "321"]) == 0
