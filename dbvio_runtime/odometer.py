@@ -9,8 +9,11 @@ Usage (the README's embedding example)::
 
 Step contract
 -------------
-* ``frame``: uint8 ``(H, W, 3)`` **RGB** (convert OpenCV BGR first), any size (resized to the
-  manifest's input size); the size may not change within a stream.
+* ``frame``: uint8 ``(H, W, 3)`` **RGB** (convert OpenCV BGR first) or grey ``(H, W)`` /
+  ``(H, W, 1)`` (replicated to three channels), any size (resized to the manifest's input size);
+  the size may not change within a stream.  With ``camera=`` (:meth:`from_dir`) the frame must
+  have that camera's resolution and is first remapped into the manifest's virtual camera
+  (depth too, nearest), and ``timestamp`` is moved into the IMU clock by ``time_offset_s``.
 * ``imu``: ``(n, 7) = [t_s, gyro_xyz rad/s, acc_xyz m/s^2]`` body frame, the samples that
   arrived since the previous frame, at any rate.  The odometer keeps the tail of the
   previous block (from its last sample at or before the previous frame time), so the
