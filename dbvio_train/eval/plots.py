@@ -195,6 +195,8 @@ def plot_sigma_vs_error(path: str | Path, sigma: ArrayLike, err: ArrayLike, titl
         ax.plot([lo, hi], [lo, hi], "k--", lw=1, label="error = sigma")
         ax.set_xscale("log")
         ax.set_yscale("log")
+        for axis in (ax.xaxis, ax.yaxis):  # minor-tick labels of a narrow log range overlap
+            axis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel(f"predicted sigma [{unit}]")
         ax.set_ylabel(f"actual |error| [{unit}]")
         ax.set_title("rotation" if unit == "deg" else "translation")
