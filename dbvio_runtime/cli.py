@@ -105,7 +105,8 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
                  depth_model: str | Path | None = None, depth_preset: str = "depth_anything_v2",
                  gravity_window_s: float = GRAVITY_ALIGN_WINDOW_S, depth: str | None = None,
                  camchain: str | Path | None = None, focal_px: float | None = None, remap: bool = True,
-                 match_rate: bool = True, on_step: Callable[..., None] | None = None, sequence: Any = None):
+                 match_rate: bool = True, on_step: Callable[..., None] | None = None, sequence: Any = None,
+                 kitti_raw: str | Path | None = None):
     """Run the model over the sequence; returns the odometer (its ``trajectory`` holds the result).
 
     The sequence's own rig (:mod:`dbvio_runtime.sequence_rig`: ``sensor.yaml`` files, or the
@@ -133,11 +134,17 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
 
     # ``sequence``: an opened source with EurocSequence's interface (a BagSequence); it carries
     # no calibration files, so its rig comes from ``camchain`` only
+    from .kitti_reader import KittiSequence, is_kitti_sequence
+
+    if sequence is None and is_kitti_sequence(seq_dir):  # KITTI odometry sequences/XX (+ raw OXTS IMU)
+        sequence = KittiSequence(seq_dir, kitti_raw)
     seq = sequence if sequence is not None else EurocSequence.open(seq_dir)
     if camchain is not None:
         rig = kalibr_rig(camchain)
+    elif sequence is not None:
+        rig = getattr(sequence, "rig", None) or SequenceRig()
     else:
-        rig = SequenceRig() if sequence is not None else euroc_rig(seq_dir)
+        rig = euroc_rig(seq_dir)
     if depth_model is not None and depth is None:
         depth = f"onnx:{depth_model}:{depth_preset}"
     mode = "none"
@@ -253,7 +260,11 @@ def main(argv: list[str] | None = None) -> int:
                                  "sequence (torch-free) and write the trajectory.")
     ap.add_argument("model_dir", help="folder with manifest.json and the ONNX graphs (dbvio-export)")
     ap.add_argument("sequence_dir", nargs="?", default=None,
-                    help="EuRoC-layout sequence (SEQ/mav0/cam0, imu0[, depth0, cam1]); or give --bag")
+                    help="EuRoC-layout sequence (SEQ/mav0/cam0, imu0[, depth0, cam1]), or a KITTI odometry "
+                         "sequences/XX folder (image_2[, image_3, depth_2], times.txt, calib.txt; IMU from the raw "
+                         "drive, see --kitti-raw); or give --bag")
+    ap.add_argument("--kitti-raw", default=None, help="a KITTI odometry SEQUENCE_DIR (sequences/XX): the raw "
+                    "recordings' folder with the OXTS IMU (default: <odometry root>/raw)")
     ap.add_argument("--bag", default=None, help="a ROS 1 (.bag) or ROS 2 (folder) bag instead of SEQUENCE_DIR "
                     "(extra [ros]: pip install 'dbvio-runtime[ros]'); calibration from --camchain")
     ap.add_argument("--image-topic", default=None, help="with --bag: sensor_msgs/Image or CompressedImage topic")
@@ -310,7 +321,8 @@ def main(argv: list[str] | None = None) -> int:
         odo = run_sequence(args.model_dir, args.sequence_dir, args.threads, args.quiet, args.depth_model,
                            args.depth_preset, args.gravity_window_s, depth=args.depth, camchain=args.camchain,
                            focal_px=args.focal_px, remap=not args.no_remap, match_rate=not args.keep_rate,
-                           on_step=(lambda *a: [h(*a) for h in hooks]) if hooks else None, sequence=bag)
+                           on_step=(lambda *a: [h(*a) for h in hooks]) if hooks else None, sequence=bag,
+                           kitti_raw=args.kitti_raw)
         odo.write_trajectory(args.out, args.format)
         if args.format == "kitti":
             from .trajectory_io import write_times

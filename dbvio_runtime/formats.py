@@ -1,4 +1,5 @@
-"""Text-file parsing shared by the loaders: every failure names the file and the line.
+"""Text-file parsing shared by the loaders (the training side's and ``dbvio-run``'s): every failure
+names the file and the line.
 
 Real datasets have truncated rows, stray NaNs and unsorted stamps; NumPy's loaders report
 them badly (or not at all), so rows are parsed here one by one into
@@ -12,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from dbvio_runtime.errors import DataFormatError
+from .errors import DataFormatError
 
 
 def require_file(path: Path, what: str = "file") -> Path:
@@ -113,3 +114,19 @@ def read_depth_file(path: Path) -> np.ndarray:
     if d is None or d.dtype != np.uint16:
         raise DataFormatError("depth PNG must be 16-bit millimetres", path)
     return d.astype(np.float32) * np.float32(1e-3)
+
+
+def imread_rgb(path: Path) -> np.ndarray:
+    """An image file as uint8 ``(H, W, 3)`` RGB (grey replicated, 16 bit scaled to 8, BGR(A) reordered)."""
+    import cv2
+
+    if not path.is_file():
+        raise DataFormatError("missing image", path)
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DataFormatError("cannot decode image (corrupt or not an image)", path)
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    if img.ndim == 2:
+        return np.repeat(img[:, :, None], 3, axis=2)
+    return np.ascontiguousarray(img[:, :, 2::-1]) if img.shape[2] >= 3 else np.repeat(img[:, :, :1], 3, axis=2)

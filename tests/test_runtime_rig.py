@@ -21,6 +21,7 @@ from dbvio_runtime.trajectory_io import read_tum  # noqa: E402
 from dbvio_train.data.rig import rig_meta  # noqa: E402
 from dbvio_train.data.synthetic import make_sequence, write_euroc  # noqa: E402
 from runtime_streams import tiny_model, torch_threads  # noqa: E402
+from test_data_kitti import kitti00  # noqa: E402,F401  (fixture)
 
 H, W = 32, 64
 
@@ -349,7 +350,7 @@ def test_relative_depth_is_scaled_to_the_training_distribution(model_dir, train_
     # a perfect relative network: disparity proportional to 1/depth, at an arbitrary scale
     gt = train_seq.load_depth(3)
     disp = np.where(gt > 0, 37.0 / np.maximum(gt, 1e-3), 0.0).astype(np.float32)
-    preset = get_preset("depth_anything_v2")
+    preset = get_preset("depth_anything_v2", keep_aspect=False)  # the output on the frame's own grid
     scaled = depth_network_output_to_input(disp[None, None], preset, H, W, norm)
     old = depth_network_output_to_input(disp[None, None], preset, H, W, cfg_norm)  # no statistic: p99
     truth = preprocess_depth(gt, H, W, cfg_norm)
@@ -442,3 +443,32 @@ def test_dbvio_run_onnx_depth_with_focal_length(model_dir, tmp_path):
     assert odo.depth_source.preset.focal_px == pytest.approx(odo._remap.output.fx)
     assert run_main([str(model_dir), str(d), "--out", str(tmp_path / "t.txt"), "--quiet", "--depth",
                      f"onnx:{path}:metric3d", "--focal-px", "321"]) == 0
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")  # the fixture's OXTS faults (gap, dropped record) are reported
+def test_dbvio_run_reads_the_kitti_odometry_layout(model_dir, tmp_path, kitti00):
+    """dbvio-run on sequences/XX (+ raw OXTS) gives the trajectory of the same data read by the
+    training loader and run from a EuRoC folder: one reader for both."""
+    from dbvio_runtime.kitti_reader import KittiSequence
+    from dbvio_train.data.kitti import load_kitti
+    from test_data_kitti import write_fixture
+
+    write_fixture(tmp_path, *kitti00)
+    seq_dir = tmp_path / "dataset" / "sequences" / "00"
+    (seq_dir / "depth_2").mkdir()
+    for i, f in enumerate(sorted((seq_dir / "image_2").glob("*.png"))):
+        np.save(seq_dir / "depth_2" / f"{f.stem}.npy", np.full((8, 26), 4.0 + 0.5 * i, np.float32))
+    train_side = load_kitti(tmp_path / "dataset", "00", raw_root=tmp_path / "raw")
+    euroc = write_euroc(train_side, tmp_path / "as_euroc")
+    ref = run_sequence(model_dir, euroc, threads=1, quiet=True).trajectory
+    odo = run_sequence(model_dir, seq_dir, threads=1, quiet=True, kitti_raw=tmp_path / "raw")
+    got = odo.trajectory
+    np.testing.assert_allclose(got[0], ref[0], atol=1e-6)
+    np.testing.assert_allclose(got[1], ref[1], atol=1e-6)
+    np.testing.assert_allclose(odo.R_bc, train_side.T_bc[:3, :3], atol=1e-12)
+    assert odo.camera == KittiSequence(seq_dir, tmp_path / "raw").rig.camera  # P2, remapped
+    # the CLI finds the layout by itself
+    out = tmp_path / "k.txt"
+    assert run_main([str(model_dir), str(seq_dir), "--kitti-raw", str(tmp_path / "raw"), "--out", str(out),
+                     "--quiet", "--threads", "1"]) == 0
+    np.testing.assert_allclose(read_tum(out).T_world_cam, got[1], atol=1e-6)

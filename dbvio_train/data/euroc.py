@@ -20,6 +20,7 @@ from dbvio_runtime.camera import read_euroc_camera
 from dbvio_runtime.errors import DataFormatError
 from dbvio_runtime.geometry import quat_wxyz_to_matrix, se3_from_rt, so3_exp, so3_log
 
+from .formats import imread_rgb as _imread_rgb
 from .formats import parse_floats, parse_ns, read_depth_file, read_rows, require_dir, require_file
 from .sequence import Sequence
 
@@ -41,21 +42,6 @@ def interpolate_poses(t_query_ns: np.ndarray, t_ns: np.ndarray, T: np.ndarray) -
     R0 = T[j, :3, :3]
     dR = so3_log(np.swapaxes(R0, -1, -2) @ T[j + 1, :3, :3])
     return se3_from_rt(R0 @ so3_exp(dR * f), p)
-
-
-def _imread_rgb(path: Path) -> np.ndarray:
-    import cv2
-
-    if not path.is_file():
-        raise DataFormatError("missing image", path)
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise DataFormatError("cannot decode image (corrupt or not an image)", path)
-    if img.dtype == np.uint16:
-        img = (img >> 8).astype(np.uint8)
-    if img.ndim == 2:
-        return np.repeat(img[:, :, None], 3, axis=2)
-    return np.ascontiguousarray(img[:, :, 2::-1]) if img.shape[2] >= 3 else np.repeat(img[:, :, :1], 3, axis=2)
 
 
 def load_euroc(seq_dir: str | Path, name: str | None = None, cache_images: bool = False) -> Sequence:

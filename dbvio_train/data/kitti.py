@@ -45,263 +45,24 @@ Choices (each one a known trap of learned-VIO code):
 
 from __future__ import annotations
 
-import calendar
-import re
-import warnings
-from dataclasses import dataclass, field
-from datetime import datetime
 from pathlib import Path
 
 import numpy as np
-from numpy.typing import NDArray
 
-from dbvio_runtime.errors import DataFormatError, InputError
-from dbvio_runtime.geometry import se3_from_rt, se3_inverse
+from dbvio_runtime.kitti_reader import (  # noqa: F401 -- the reader's names, as before
+    ODOMETRY_TO_RAW,
+    SEQUENCES_WITHOUT_IMU,
+    KittiImuReport,
+    kitti_T_body_cam,
+    parse_kitti_timestamp,
+    read_kitti_odometry,
+    read_kitti_timestamps,
+    read_oxts,
+    read_rigid_calib,
+)
 
-from .euroc import _imread_rgb
-from .formats import check_increasing, parse_floats, read_depth_file, read_rows, require_dir, require_file
+from .formats import imread_rgb, read_depth_file
 from .sequence import Sequence
-
-#: odometry sequence -> (raw date, drive number, first raw frame, last raw frame); 03: no raw data
-ODOMETRY_TO_RAW: dict[str, tuple[str, str, int, int]] = {
-    "00": ("2011_10_03", "0027", 0, 4540),
-    "01": ("2011_10_03", "0042", 0, 1100),
-    "02": ("2011_10_03", "0034", 0, 4660),
-    "03": ("2011_09_26", "0067", 0, 800),
-    "04": ("2011_09_30", "0016", 0, 270),
-    "05": ("2011_09_30", "0018", 0, 2760),
-    "06": ("2011_09_30", "0020", 0, 1100),
-    "07": ("2011_09_30", "0027", 0, 1100),
-    "08": ("2011_09_30", "0028", 1100, 5170),
-    "09": ("2011_09_30", "0033", 0, 1590),
-    "10": ("2011_09_30", "0034", 0, 1200),
-}
-SEQUENCES_WITHOUT_IMU = frozenset({"03"})
-
-OXTS_NUM_FIELDS = 30
-OXTS_ACC_COLS = (11, 12, 13)  # ax ay az: body frame (x forward, y left, z up), m/s^2
-OXTS_GYRO_COLS = (17, 18, 19)  # wx wy wz: body frame, rad/s
-#: IMU gaps longer than this (s) are reported
-REPORT_GAP_S = 0.1
-#: IMU gaps longer than this (s) inside the frame span are not bridged: an error
-MAX_BRIDGE_GAP_S = 0.5
-#: IMU kept around the frames (s): AGE's gravity alignment reads the first samples
-IMU_MARGIN_S = 1.0
-#: raw image timestamps and times.txt may disagree this much (s) over the sequence before a warning
-CLOCK_MISMATCH_WARN_S = 0.05
-
-_STAMP = re.compile(r"^(\d{4}-\d{2}-\d{2} \d{2}:\d{2}:\d{2})(?:\.(\d{1,9}))?$")
-
-
-@dataclass
-class KittiImuReport:
-    """What the OXTS validation found; attached to the loaded sequence as ``seq.imu_report``."""
-
-    drive_dir: Path
-    source: str  # "extract" (~100 Hz) or "sync" (10 Hz)
-    clock: str  # how the IMU clock was tied to times.txt
-    num_records: int = 0  # records used (after the fixes below)
-    num_unsorted: int = 0  # records out of time order (sorted)
-    num_duplicates: int = 0  # records with a repeated stamp (dropped)
-    num_missing_files: int = 0  # timestamp lines without their data file (dropped records)
-    gaps: list[tuple[float, float]] = field(default_factory=list)  # (start t_s, length s), > REPORT_GAP_S
-
-    @property
-    def clean(self) -> bool:
-        return not (self.num_unsorted or self.num_duplicates or self.num_missing_files or self.gaps)
-
-
-def parse_kitti_timestamp(text: str, path: Path, line: int) -> int:
-    """``"2011-10-03 12:55:34.910497697"`` -> integer nanoseconds since the Unix epoch (UTC)."""
-    m = _STAMP.match(text.strip())
-    if m is None:
-        raise DataFormatError(f"timestamp {text.strip()!r} is not 'YYYY-MM-DD HH:MM:SS.fffffffff'", path, line)
-    try:
-        dt = datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S")
-    except ValueError as e:
-        raise DataFormatError(f"invalid timestamp {text.strip()!r}: {e}", path, line) from None
-    frac_ns = int((m.group(2) or "0").ljust(9, "0"))
-    return calendar.timegm(dt.timetuple()) * 1_000_000_000 + frac_ns
-
-
-def read_kitti_timestamps(path: Path) -> tuple[NDArray[np.int64], list[int]]:
-    """Every non-empty line of a raw ``timestamps.txt`` -> (ns, 1-based line numbers), file order."""
-    require_file(path, "timestamps file")
-    ts, lines = [], []
-    with open(path, "r", encoding="utf-8", errors="replace") as f:
-        for ln, raw in enumerate(f, start=1):
-            if raw.strip():
-                ts.append(parse_kitti_timestamp(raw, path, ln))
-                lines.append(ln)
-    if not ts:
-        raise DataFormatError("no timestamps", path)
-    return np.asarray(ts, dtype=np.int64), lines
-
-
-def read_calib_keys(path: Path) -> dict[str, tuple[NDArray[np.float64], int]]:
-    """``KEY: v1 v2 ...`` lines -> {KEY: (values, line)}; non-numeric lines (calib_time) are skipped."""
-    require_file(path, "calibration file")
-    out: dict[str, tuple[NDArray[np.float64], int]] = {}
-    with open(path, "r", encoding="utf-8", errors="replace") as f:
-        for ln, raw in enumerate(f, start=1):
-            key, sep, rest = raw.partition(":")
-            if not sep:
-                continue
-            try:
-                vals = np.array([float(x) for x in rest.split()])
-            except ValueError:
-                continue
-            if vals.size and not np.all(np.isfinite(vals)):
-                raise DataFormatError(f"{key.strip()} holds NaN or Inf", path, ln)
-            out[key.strip()] = (vals, ln)
-    return out
-
-
-def _calib_value(keys: dict, key: str, size: int, path: Path) -> NDArray[np.float64]:
-    if key not in keys:
-        raise DataFormatError(f"no '{key}:' line", path)
-    vals, ln = keys[key]
-    if vals.size != size:
-        raise DataFormatError(f"'{key}:' needs {size} numbers, got {vals.size}", path, ln)
-    return vals
-
-
-def read_rigid_calib(path: Path) -> NDArray[np.float64]:
-    """A raw-drive ``R: (9) / T: (3)`` calibration file -> 4x4 transform."""
-    keys = read_calib_keys(path)
-    R = _calib_value(keys, "R", 9, path).reshape(3, 3)
-    t = _calib_value(keys, "T", 3, path)
-    return se3_from_rt(R, t)
-
-
-def kitti_T_body_cam(date_dir: Path) -> NDArray[np.float64]:
-    """``T_body_cam`` (IMU <- rectified cam0) of a raw recording day (see the module docstring)."""
-    T_velo_imu = read_rigid_calib(date_dir / "calib_imu_to_velo.txt")
-    T_cam_velo = read_rigid_calib(date_dir / "calib_velo_to_cam.txt")
-    T_rect = np.eye(4)
-    c2c = date_dir / "calib_cam_to_cam.txt"
-    if c2c.is_file():
-        T_rect[:3, :3] = _calib_value(read_calib_keys(c2c), "R_rect_00", 9, c2c).reshape(3, 3)
-    return se3_inverse(T_rect @ T_cam_velo @ T_velo_imu)
-
-
-def _read_poses(path: Path) -> NDArray[np.float64]:
-    rows, lines = read_rows(require_file(path, "poses file"), 12)
-    vals = parse_floats(path, rows, lines)
-    T = np.tile(np.eye(4), (len(rows), 1, 1))
-    T[:, :3, :4] = vals.reshape(-1, 3, 4)
-    return T
-
-
-def _find_drive(raw_root: Path, date: str, drive: str) -> tuple[Path, str]:
-    date_dir = require_dir(raw_root / date, f"raw recording day folder (raw_root={raw_root})")
-    ext = date_dir / f"{date}_drive_{drive}_extract"
-    if (ext / "oxts").is_dir():
-        return ext, "extract"
-    sync = date_dir / f"{date}_drive_{drive}_sync"
-    if (sync / "oxts").is_dir():
-        warnings.warn(f"{sync}: using the 10 Hz synced OXTS (the ~100 Hz '_extract' drive is absent); "
-                      "the IMU windows are interpolated from 1 sample a frame", stacklevel=3)
-        return sync, "sync"
-    raise DataFormatError(f"missing OXTS: neither {ext.name}/oxts nor {sync.name}/oxts exists", date_dir)
-
-
-def read_oxts(drive_dir: Path, report: KittiImuReport) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
-    """Validated OXTS records -> (ns sorted unique, (n, 6) [gyro wx wy wz, acc ax ay az])."""
-    oxts = drive_dir / "oxts"
-    ts_path = oxts / "timestamps.txt"
-    ts, ts_lines = read_kitti_timestamps(ts_path)
-    data_dir = require_dir(oxts / "data", "OXTS data folder")
-    keep_t, keep_v, keep_ln = [], [], []
-    for i, (t, ln) in enumerate(zip(ts, ts_lines)):
-        p = data_dir / f"{i:010d}.txt"
-        if not p.is_file():
-            report.num_missing_files += 1
-            continue
-        rows, lines = read_rows(p, OXTS_NUM_FIELDS)
-        if len(rows) != 1:
-            raise DataFormatError(f"an OXTS record holds one line, got {len(rows)}", p, lines[1])
-        v = parse_floats(p, rows, lines)[0]
-        keep_t.append(t)
-        keep_v.append(v[list(OXTS_GYRO_COLS + OXTS_ACC_COLS)])
-        keep_ln.append(ln)
-    if report.num_missing_files:
-        warnings.warn(f"{data_dir}: {report.num_missing_files} OXTS records have a timestamp but no data file "
-                      "(dropped records, skipped)", stacklevel=3)
-    if len(keep_t) < 2:
-        raise DataFormatError("fewer than 2 OXTS records", ts_path)
-    t = np.asarray(keep_t, dtype=np.int64)
-    v = np.asarray(keep_v)
-    ln = np.asarray(keep_ln)
-    back = np.flatnonzero(np.diff(t) < 0)
-    if back.size:
-        report.num_unsorted = int(back.size)
-        warnings.warn(f"{ts_path}:{ln[back[0] + 1]}: {back.size} OXTS timestamps go back in time; "
-                      "records sorted by time", stacklevel=3)
-        order = np.argsort(t, kind="stable")
-        t, v, ln = t[order], v[order], ln[order]
-    dup = np.flatnonzero(np.diff(t) == 0) + 1
-    if dup.size:
-        report.num_duplicates = int(dup.size)
-        warnings.warn(f"{ts_path}:{ln[dup[0]]}: {dup.size} duplicate OXTS timestamps; the first record of each "
-                      "is kept", stacklevel=3)
-        t, v, ln = np.delete(t, dup), np.delete(v, dup, axis=0), np.delete(ln, dup)
-    check_increasing(ts_path, t, ln.tolist())
-    report.num_records = int(t.size)
-    return t, v
-
-
-def _raw_time_of_frame(drive_dir: Path, start: int, times: NDArray, oxts_t0_ns: int,
-                       n: int) -> tuple[int, str]:
-    """Raw clock (ns) of the first odometry frame, and how it was found."""
-    date_dir = drive_dir.parent
-    stem = drive_dir.name.rsplit("_", 1)[0]
-    for kind in ("sync", "extract"):
-        p = date_dir / f"{stem}_{kind}" / "image_02" / "timestamps.txt"
-        if not p.is_file():
-            continue
-        ts, lines = read_kitti_timestamps(p)
-        if ts.size <= start:
-            raise DataFormatError(f"raw frame {start} (first frame of the odometry sequence) is not in the "
-                                  f"{ts.size} image timestamps", p)
-        last = start + n - 1
-        if last < ts.size:
-            span_raw = (ts[last] - ts[start]) * 1e-9
-            if abs(span_raw - (times[-1] - times[0])) > CLOCK_MISMATCH_WARN_S:
-                warnings.warn(f"{p}: raw frames {start}-{last} span {span_raw:.3f} s but times.txt spans "
-                              f"{times[-1] - times[0]:.3f} s", stacklevel=4)
-        return int(ts[start]), f"image_02 ({kind})"
-    warnings.warn(f"{drive_dir}: no image_02/timestamps.txt; assuming the first odometry frame is "
-                  f"{start} mean frame intervals after the first OXTS record", stacklevel=4)
-    return oxts_t0_ns + int(round(start * float(np.mean(np.diff(times))) * 1e9)), "assumed"
-
-
-def _resample(t_s: NDArray, vals: NDArray, t_lo: float, t_hi: float, rate_hz: float) -> NDArray[np.float64]:
-    """Uniform ``rate_hz`` grid over ``[t_lo, t_hi]`` (t_hi appended if missed) -> (n, 7)."""
-    n = int(np.floor((t_hi - t_lo) * rate_hz + 1e-9)) + 1
-    grid = t_lo + np.arange(n) / rate_hz
-    if grid[-1] < t_hi - 1e-9:
-        grid = np.r_[grid, t_hi]
-    out = np.empty((grid.size, 7))
-    out[:, 0] = grid
-    for c in range(6):
-        out[:, c + 1] = np.interp(grid, t_s, vals[:, c])
-    return out
-
-
-def _depth_files(seq_dir: Path, frame_files: list[Path]) -> list[Path] | None:
-    """Optional precomputed monocular depth (the paper's Metric3D maps): ``sequences/XX/depth_2/<stem>``
-    ``.npy`` (float32 m) or ``.png`` (16-bit mm), one per image; ``None`` when the folder is absent."""
-    d = seq_dir / "depth_2"
-    if not d.is_dir():
-        return None
-    out = []
-    for f in frame_files:
-        cands = [d / (f.stem + ext) for ext in (".npy", ".png") if (d / (f.stem + ext)).is_file()]
-        if not cands:
-            raise DataFormatError(f"no depth map for image {f.name} (expected {f.stem}.npy or .png)", d)
-        out.append(cands[0])
-    return out
 
 
 def load_kitti(
@@ -317,87 +78,22 @@ def load_kitti(
     The result also carries ``imu_report`` (:class:`KittiImuReport`), ``time_origin_ns`` (raw
     clock of ``times_s == 0``), ``frame_files`` and ``raw_frames`` (raw frame index per frame).
     """
-    root = Path(odometry_root)
-    sid = f"{int(seq_id):02d}" if str(seq_id).strip().isdigit() else str(seq_id).strip()
-    seq_dir = root / "sequences" / sid
-    if sid in SEQUENCES_WITHOUT_IMU:
-        date, drive, _, _ = ODOMETRY_TO_RAW[sid]
-        raise DataFormatError(f"KITTI odometry sequence {sid} has no IMU data: its raw drive {date}_drive_{drive} "
-                              "is not in the KITTI raw release (no OXTS); use another sequence", seq_dir)
-    if sid not in ODOMETRY_TO_RAW:
-        raise DataFormatError(f"KITTI odometry sequence {sid!r} has no raw drive (ground truth and IMU exist for "
-                              f"{', '.join(sorted(set(ODOMETRY_TO_RAW) - SEQUENCES_WITHOUT_IMU))})", seq_dir)
-    if imu_rate_hz <= 0:
-        raise InputError(f"imu_rate_hz must be > 0, got {imu_rate_hz}")
-    date, drive, start, end = ODOMETRY_TO_RAW[sid]
-    require_dir(seq_dir, f"sequence folder for {sid}")
-    img_dir = require_dir(seq_dir / "image_2", "image_2 folder (left colour camera)")
-    frame_files = sorted(img_dir.glob("*.png"))
-    if not frame_files:
-        raise DataFormatError("no .png images", img_dir)
-    times_path = require_file(seq_dir / "times.txt", "times.txt")
-    rows, t_lines = read_rows(times_path, 1)
-    times = parse_floats(times_path, rows, t_lines)[:, 0]
-    check_increasing(times_path, times, t_lines)
-    poses_path = root / "poses" / f"{sid}.txt"
-    T_wc = _read_poses(poses_path)
-    n = len(frame_files)
-    if not (times.size == T_wc.shape[0] == n):
-        raise DataFormatError(f"unequal lengths: {n} images in {img_dir}, {times.size} times in {times_path}, "
-                              f"{T_wc.shape[0]} poses", poses_path)
-    if n > end - start + 1:
-        raise DataFormatError(f"{n} frames but the raw drive {date}_drive_{drive} holds odometry frames "
-                              f"{start}-{end} ({end - start + 1})", times_path)
-    if n < end - start + 1:
-        warnings.warn(f"{seq_dir}: {n} frames, fewer than the {end - start + 1} of the full sequence "
-                      "(a prefix is loaded)", stacklevel=2)
-    calib_path = seq_dir / "calib.txt"
-    P2 = _calib_value(read_calib_keys(calib_path), "P2", 12, calib_path).reshape(3, 4)
-    K = P2[:, :3].copy()
-    first = _imread_rgb(frame_files[0])
-
-    raw = root / "raw" if raw_root is None else Path(raw_root)
-    drive_dir, source = _find_drive(raw, date, drive)
-    T_bc = kitti_T_body_cam(drive_dir.parent)
-    report = KittiImuReport(drive_dir=drive_dir, source=source, clock="")
-    oxts_ns, oxts_vals = read_oxts(drive_dir, report)
-    t0_ns, report.clock = _raw_time_of_frame(drive_dir, start, times, int(oxts_ns[0]), n)
-    origin_ns = t0_ns - int(round(times[0] * 1e9))  # raw clock of times.txt's zero
-    t_imu = (oxts_ns - origin_ns) * 1e-9
-    ts_path = drive_dir / "oxts" / "timestamps.txt"
-    if t_imu[0] > times[0] + 1e-3 or t_imu[-1] < times[-1] - 1e-3:
-        raise DataFormatError(f"the IMU does not cover the frames: OXTS spans [{t_imu[0]:.3f}, {t_imu[-1]:.3f}] s, "
-                              f"frames [{times[0]:.3f}, {times[-1]:.3f}] s (times.txt clock)", ts_path)
-    dt = np.diff(t_imu)
-    # the 10 Hz synced stream's ~0.104 s record spacing is its rate, not a gap
-    report_gap_s = max(REPORT_GAP_S, 1.5 * float(np.median(dt)))
-    for j in np.flatnonzero(dt > report_gap_s):
-        report.gaps.append((float(t_imu[j]), float(dt[j])))
-        if dt[j] > MAX_BRIDGE_GAP_S and t_imu[j + 1] > times[0] and t_imu[j] < times[-1]:
-            raise DataFormatError(f"IMU gap of {dt[j]:.3f} s at t={t_imu[j]:.3f} s does not cover the frame "
-                                  f"interval (> {MAX_BRIDGE_GAP_S} s is not interpolated)", ts_path)
-    if report.gaps:
-        warnings.warn(f"{ts_path}: {len(report.gaps)} OXTS gaps > {report_gap_s:.3f} s (longest "
-                      f"{max(g[1] for g in report.gaps):.3f} s), bridged by linear interpolation", stacklevel=2)
-    t_lo = max(t_imu[0], times[0] - IMU_MARGIN_S)
-    t_hi = min(t_imu[-1], times[-1] + IMU_MARGIN_S)
-    imu = _resample(t_imu, oxts_vals, t_lo, t_hi, float(imu_rate_hz))
-
-    depth_files = _depth_files(seq_dir, frame_files)
+    k = read_kitti_odometry(odometry_root, seq_id, raw_root, imu_rate_hz)
+    frame_files, depth_files = k.frame_files, k.depth_files
     seq = Sequence(
-        name=name or f"kitti_{sid}",
-        times_s=times,
-        T_world_cam=T_wc,
-        imu=imu,
-        T_bc=T_bc,
-        K=K,
-        image_size=first.shape[:2],
-        rgb_loader=lambda i: _imread_rgb(frame_files[i]),
+        name=name or f"kitti_{k.sid}",
+        times_s=k.times_s,
+        T_world_cam=k.T_world_cam,
+        imu=k.imu,
+        T_bc=k.T_bc,
+        K=k.K,
+        image_size=k.image_size,
+        rgb_loader=lambda i: imread_rgb(frame_files[i]),
         depth_loader=None if depth_files is None else (lambda i: read_depth_file(depth_files[i])),
         cache_images=cache_images,
     )
-    seq.imu_report = report
-    seq.time_origin_ns = origin_ns
+    seq.imu_report = k.imu_report
+    seq.time_origin_ns = k.time_origin_ns
     seq.frame_files = frame_files
-    seq.raw_frames = np.arange(start, start + n)
+    seq.raw_frames = np.arange(k.start, k.start + len(frame_files))
     return seq
