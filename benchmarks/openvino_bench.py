@@ -111,6 +111,8 @@ def results(odos: dict[str, Any], med: dict[str, float], bd: dict[str, Any], ski
     names = [k for k in (*PAIRS, *PAIRS.values()) if k in odos]
     out["encoders_ms"] = {k: round(odos[k].covered_median_ms(encoders), 3) for k in names} if encoders else {}
     out["graphs_ms"] = {k: {g: s["median_ms"] for g, s in bd[k]["graphs"].items()} for k in names}
+    # what each graph of each compared variant really ran on (onnxruntime's provider or "OpenVINO CPU")
+    out["graph_backends"] = {k: {g: ts.inner.providers[0] for g, ts in odos[k].sessions.items()} for k in names}
     ratios = {}
     if "openvino_fp32" in med:
         ratios["openvino_over_ort_fp32"] = round(med["openvino_fp32"] / med["ort_fp32"], 3)

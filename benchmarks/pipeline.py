@@ -78,17 +78,24 @@ class TimedOdometer:
     @classmethod
     def load(cls, model_dir: str | Path, threads: int | None = 2, seed: int = 0, parallel: bool = True,
              graph_cache: Any = "auto", backend: str = "onnxruntime",
-             openvino_graphs: tuple[str, ...] = ()) -> "TimedOdometer":
+             openvino_graphs: tuple[str, ...] = (), int8_conv: str = "conv_gemm") -> "TimedOdometer":
         """The shipped session policy (``Odometer.from_dir``'s ``load_sessions``), each session timed.
 
-        ``backend="openvino"``: the same odometer and thread plan over
+        ``backend="onnxruntime"`` forces every graph onto onnxruntime and the int8 convs' form
+        to ``int8_conv`` (default: the graph's own, lowered file) -- ``load_sessions`` would
+        otherwise pick per graph on this machine, OpenVINO included; ``"auto"``: the shipped
+        default choice.  ``backend="openvino"``: the same odometer and thread plan over
         :class:`~dbvio_runtime.openvino_backend.OpenVinoSession` graphs; ``openvino_graphs``
         (with onnxruntime): those graphs on OpenVINO, the others on onnxruntime.
         """
         t0 = time.perf_counter()
         manifest = Manifest.load(model_dir, verify=False)
-        opts = OdometerOptions(threads=threads, keep_trajectory=False, parallel=parallel, graph_cache=graph_cache)
-        if backend == "onnxruntime":
+        opts = OdometerOptions(threads=threads, keep_trajectory=False, parallel=parallel, graph_cache=graph_cache,
+                               **({} if backend in ("auto", "openvino") else
+                                  {"backend": "onnxruntime", "int8_conv": int8_conv}))
+        if backend == "auto":
+            raw = load_sessions(manifest, opts)
+        elif backend == "onnxruntime":
             raw = load_sessions(manifest, opts)
             if openvino_graphs:
                 from dbvio_runtime.openvino_backend import load_openvino_sessions
@@ -99,7 +106,7 @@ class TimedOdometer:
 
             raw = load_openvino_sessions(manifest, opts)
         else:
-            raise ValueError(f"backend must be 'onnxruntime' or 'openvino', got {backend!r}")
+            raise ValueError(f"backend must be 'onnxruntime', 'openvino' or 'auto', got {backend!r}")
         sessions = {name: TimedSession(s) for name, s in raw.items()}
         odo = Odometer(manifest, sessions, opts)
         load_s = time.perf_counter() - t0

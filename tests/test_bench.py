@@ -84,6 +84,9 @@ def test_quick_benchmark_run_writes_report(tmp_path):
         assert 0.0 <= small["openvino_max_abs_diff"] < 1e-3 and small["openvino_int8_max_abs_diff"] < 1e-2
         assert set(small["openvino_parity"]["openvino_fp32"]["graphs"]) == set(graphs)
         assert small["encoders_ms"]["openvino_fp32"] > 0 and "OpenVINO" in md
+        backends = small["graph_backends"]  # the ORT columns are onnxruntime only, the OpenVINO ones OpenVINO only
+        assert set(backends["ort_fp32"].values()) == set(backends["ort_int8"].values()) == {"CPUExecutionProvider"}
+        assert set(backends["openvino_fp32"].values()) == {"OpenVINO CPU"}
     else:
         assert small["openvino_fp32_ms"] is None and small["openvino_skipped"]
 
