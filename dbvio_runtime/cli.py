@@ -169,8 +169,11 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
     if rig.T_body_cam is None:
         note("the sequence gives no camera-IMU extrinsics (sensor.yaml T_BS / --camchain): using the training "
              "rig's T_body_cam from the manifest")
+    from .odometer import OdometerOptions
+
     odo = Odometer.from_dir(model_dir, threads=threads, depth_source=depth_source, camera=camera,
-                            T_body_cam=rig.T_body_cam, time_offset_s=rig.time_offset_s)
+                            T_body_cam=rig.T_body_cam, time_offset_s=rig.time_offset_s,
+                            options=None if match_rate else OdometerOptions(min_interval_fraction=None))
     if depth_source is not None and depth_source.preset.canonical_focal_px is not None and focal_px is None:
         # a metric preset needs the focal length of the frames it gets: the remapped (virtual) camera's
         # when the odometer remaps, else the sequence camera's; --focal-px overrides

@@ -152,6 +152,12 @@ class OdometerOptions:
     #: physically implausible magnitudes are refused before they overflow float32 graphs
     max_abs_gyro_rad_s: float = 1000.0
     max_abs_acc_m_s2: float = 10_000.0
+    #: a frame interval shorter than this fraction of the model's training interval
+    #: (``manifest.frame_interval_s``) is refused with FrameRateError: the camera is faster than
+    #: the rate the model predicts displacements for; run every n-th frame and pass the skipped
+    #: frames' IMU on (``sequence_rig.decimation_factor``).  None: no check.  Longer intervals
+    #: (dropped frames) are not refused here (``max_gap_s``, the FRAME_DROPPED flag)
+    min_interval_fraction: float | None = 0.75
     #: keep the accumulated trajectory in memory for :meth:`Odometer.write_trajectory`
     keep_trajectory: bool = True
     # ---- health flags (StepResult.status, dbvio_runtime.health); they never refuse a step
@@ -202,6 +208,9 @@ class OdometerOptions:
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
                 raise InputError(f"OdometerOptions.{name} must be a positive int or None, got {v!r}")
+        mif = self.min_interval_fraction
+        if mif is not None and (isinstance(mif, bool) or not isinstance(mif, (int, float)) or not 0 < mif < 1):
+            raise InputError(f"OdometerOptions.min_interval_fraction must be in (0, 1) or None, got {mif!r}")
         for name in ("max_gap_s", "max_imu_gap_s", "max_abs_gyro_rad_s", "max_abs_acc_m_s2"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v < float("inf")):
@@ -581,6 +590,14 @@ class Odometer:
             raise TimestampError(f"frame time {t!r} s is not after the previous frame's {t_prev!r} s")
         if t - t_prev > self.options.max_gap_s:
             raise TimestampError(f"frame interval {t - t_prev:.6f} s exceeds max_gap_s {self.options.max_gap_s}")
+        trained = self.manifest.frame_interval_s
+        if trained is not None and self.options.min_interval_fraction is not None \
+                and t - t_prev < self.options.min_interval_fraction * trained:
+            from .errors import FrameRateError
+
+            raise FrameRateError(f"frame interval {(t - t_prev) * 1e3:.1f} ms is far below the model's training "
+                                 f"interval {trained * 1e3:.1f} ms: run every n-th frame and pass the skipped frames' "
+                                 "IMU on with the next one (dbvio_runtime.sequence_rig.decimation_factor)")
         if block.shape[0] and self._imu_tail.shape[0] and block[0, 0] <= self._imu_tail[-1, 0]:
             raise TimestampError(f"imu: first sample t={block[0, 0]!r} is not after the previous block's last "
                                  f"t={self._imu_tail[-1, 0]!r}")

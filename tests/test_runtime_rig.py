@@ -472,3 +472,27 @@ def test_dbvio_run_reads_the_kitti_odometry_layout(model_dir, tmp_path, kitti00)
     assert run_main([str(model_dir), str(seq_dir), "--kitti-raw", str(tmp_path / "raw"), "--out", str(out),
                      "--quiet", "--threads", "1"]) == 0
     np.testing.assert_allclose(read_tum(out).T_world_cam, got[1], atol=1e-6)
+
+
+def test_odometer_refuses_a_camera_faster_than_the_training_rate(model_dir, train_seq):
+    from dataclasses import replace
+
+    from dbvio_runtime import OdometerOptions
+
+    blocks = list(_imu_blocks(train_seq))
+    odo = Odometer.from_dir(model_dir, threads=1)
+    odo.step(train_seq.load_rgb(0), blocks[0], timestamp=0.0, depth=train_seq.load_depth(0))
+    before = odo.state()
+    half = train_seq.imu[(train_seq.imu[:, 0] > train_seq.imu[len(blocks[0]) - 1, 0]) & (train_seq.imu[:, 0] <= 0.05)]
+    with pytest.raises(FrameRateError, match="every n-th frame"):  # 20 Hz frames into a 10 Hz model
+        odo.step(train_seq.load_rgb(1), half, timestamp=0.05, depth=train_seq.load_depth(1))
+    assert odo.state().index == before.index  # refused: nothing changed
+    # skipping that frame and passing its IMU on is the fix: the next frame at 0.1 s is accepted
+    rest = train_seq.imu[(train_seq.imu[:, 0] > 0.05) & (train_seq.imu[:, 0] <= train_seq.imu[len(blocks[0]) + len(blocks[1]) - 1, 0])]
+    r = odo.step(train_seq.load_rgb(1), np.concatenate([half, rest]), timestamp=0.1, depth=train_seq.load_depth(1))
+    assert r.index == 1
+    loose = Odometer.from_dir(model_dir, threads=1, options=replace(OdometerOptions(), min_interval_fraction=None))
+    loose.step(train_seq.load_rgb(0), blocks[0], timestamp=0.0, depth=train_seq.load_depth(0))
+    assert loose.step(train_seq.load_rgb(1), half, timestamp=0.05, depth=train_seq.load_depth(1)).index == 1
+    with pytest.raises(InputError, match="min_interval_fraction"):
+        OdometerOptions(min_interval_fraction=1.5)
