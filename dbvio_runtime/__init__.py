@@ -10,8 +10,11 @@ from importlib import import_module
 from typing import Any
 
 from .errors import (
+    CalibrationError,
+    CameraMismatchError,
     DataFormatError,
     DbvioRuntimeError,
+    FrameRateError,
     ImuWindowError,
     InferenceError,
     InputError,
@@ -29,12 +32,17 @@ _LAZY = {
     "StepResult": ".odometer",
     "OdometerOptions": ".odometer",
     "Manifest": ".manifest",
+    "CameraModel": ".camera",
+    "StereoDepthSource": ".stereo",
     "StepStatus": ".health",
 }
 
 __all__ = [
+    "CalibrationError",
+    "CameraMismatchError",
     "DataFormatError",
     "DbvioRuntimeError",
+    "FrameRateError",
     "ImuWindowError",
     "InferenceError",
     "InputError",
