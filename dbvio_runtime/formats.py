@@ -29,11 +29,15 @@ def require_dir(path: Path, what: str = "folder") -> Path:
 
 
 def read_rows(
-    path: Path, num_cols: int, delimiter: str | None = None, min_cols: bool = False, comment: str = "#"
+    path: Path, num_cols: int, delimiter: str | None = None, min_cols: bool = False, comment: str = "#",
+    dropped: list[tuple[int, str]] | None = None,
 ) -> tuple[list[list[str]], list[int]]:
     """Split non-empty, non-comment lines into fields; returns (rows, 1-based line numbers).
 
     ``min_cols``: rows may carry more than ``num_cols`` fields (extra ones are dropped).
+    ``dropped``: when given, a row with too few / too many fields (a truncated record) is skipped
+    and ``(line, reason)`` appended to it instead of raising -- for streams where the caller
+    splits the sequence at the hole (the training loaders), never silently.
     """
     require_file(path)
     rows, lines = [], []
@@ -46,6 +50,9 @@ def read_rows(
             if fields and fields[-1] == "" and delimiter:
                 fields = fields[:-1]
             if len(fields) < num_cols or (not min_cols and len(fields) != num_cols):
+                if dropped is not None:
+                    dropped.append((ln, f"{len(fields)} of {num_cols} fields (truncated row)"))
+                    continue
                 raise DataFormatError(
                     f"expected {'at least ' if min_cols else ''}{num_cols} fields, got {len(fields)} (truncated row?)",
                     path,
@@ -98,8 +105,12 @@ def check_increasing(path: Path, t: NDArray, lines: list[int]) -> None:
         raise DataFormatError(f"timestamps not strictly increasing ({t[i]} after {t[i - 1]})", path, lines[i])
 
 
-def read_depth_file(path: Path) -> np.ndarray:
-    """A depth map file: ``.npy`` float32 metres, or 16-bit ``.png`` millimetres (EuRoC depth0, KITTI depth_2)."""
+def read_depth_file(path: Path, expected_hw: tuple[int, int] | None = None) -> np.ndarray:
+    """A depth map file: ``.npy`` float32 metres, or 16-bit ``.png`` millimetres (EuRoC depth0, KITTI depth_2).
+
+    ``expected_hw``: the frame's ``(H, W)``; a map of another shape is refused naming the file (a
+    map at another resolution would be stretched onto the frame, silently misaligned).
+    """
     if not path.is_file():
         raise DataFormatError("missing depth file", path)
     if path.suffix == ".npy":
@@ -107,13 +118,18 @@ def read_depth_file(path: Path) -> np.ndarray:
             d = np.load(path)
         except (ValueError, OSError) as e:
             raise DataFormatError(f"cannot read depth .npy: {e}", path) from None
-        return np.asarray(d, dtype=np.float32)
-    import cv2
+        d = np.asarray(d, dtype=np.float32)
+    else:
+        import cv2
 
-    d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if d is None or d.dtype != np.uint16:
-        raise DataFormatError("depth PNG must be 16-bit millimetres", path)
-    return d.astype(np.float32) * np.float32(1e-3)
+        d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if d is None or d.dtype != np.uint16:
+            raise DataFormatError("depth PNG must be 16-bit millimetres", path)
+        d = d.astype(np.float32) * np.float32(1e-3)
+    if expected_hw is not None and tuple(d.shape) != tuple(expected_hw):
+        raise DataFormatError(f"depth map of shape {tuple(d.shape)}, but its frame is {tuple(expected_hw)} (H, W): "
+                              "one depth map per frame, in the frame's pixels", path)
+    return d
 
 
 def imread_rgb(path: Path) -> np.ndarray:

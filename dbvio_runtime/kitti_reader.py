@@ -5,9 +5,13 @@ Layout read (``odometry_root`` is the benchmark's ``dataset`` folder)::
 
     odometry_root/sequences/XX/{image_2/*.png, times.txt, calib.txt}
     odometry_root/poses/XX.txt
-    raw_root/<date>/{calib_imu_to_velo.txt, calib_velo_to_cam.txt[, calib_cam_to_cam.txt]}
+    raw_root/<date>/{calib_imu_to_velo.txt, calib_velo_to_cam.txt, calib_cam_to_cam.txt}
     raw_root/<date>/<date>_drive_<nnnn>_extract/oxts/{timestamps.txt, data/0000000000.txt ...}
-                                                 [image_02/timestamps.txt]
+    raw_root/<date>/<date>_drive_<nnnn>_sync/image_02/timestamps.txt   (the camera clock)
+
+Raw downloads needed per drive: ``<drive>_extract`` (the ~100 Hz OXTS; its ``oxts`` folder is
+enough), ``<drive>_sync`` (``image_02/timestamps.txt``: the camera clock; its ``oxts`` is the
+10 Hz fallback) and the day's ``<date>_calib``.
 
 ``raw_root`` defaults to ``odometry_root/raw``.  Sequence XX maps to a raw drive and frame
 range through :data:`ODOMETRY_TO_RAW` (the table of the KITTI odometry devkit); sequence 03's
@@ -21,25 +25,32 @@ Choices (each one a known trap of learned-VIO code):
   two rectified cameras share their rotation and sit ~6 cm apart along x, so the relative
   motions differ only by that lever arm).
 * **Extrinsic.** ``T_bc = inv(R_rect_00 @ T_cam0_velo @ T_velo_imu)``: the IMU to rectified
-  cam0 (the frame of the poses).  ``R_rect_00`` comes from ``calib_cam_to_cam.txt`` and is the
-  identity when that file is absent (unrectified cam0; R_rect_00 is a < 1 degree rotation).
+  cam0 (the frame of the poses).  ``R_rect_00`` comes from ``calib_cam_to_cam.txt``, which is
+  required: without it the extrinsic would be the unrectified cam0's (off by R_rect_00, < 1 degree,
+  a bias in every AGE attitude), so its absence is an error, not an identity.
 * **IMU.** OXTS body-frame ``ax ay az`` (fields 11-13) and ``wx wy wz`` (fields 17-19),
   never the earth-tangent ``af al au`` / ``wf wl wu``.  The unsynced ``_extract`` drive
-  (~100 Hz) is preferred; ``_sync`` (10 Hz) is accepted with a warning.
+  (~100 Hz) is the documented default; ``_sync`` (10 Hz) is accepted with a warning (the k+1
+  samples of a pair are then interpolated from 2 real records) and a coverage tolerance of its
+  own clock's jitter (:data:`SYNC_JITTER_S`: its records are stamped a few ms off the frames).
 * **IMU validation** (reported in ``seq.imu_report`` and by ``warnings.warn``; records are
   placed by their timestamps, never by row count): unsorted records are sorted (warning),
   duplicate stamps keep the first record (warning), a timestamp line without its data file
-  is a dropped record (warning), gaps > :data:`REPORT_GAP_S` (or 1.5 record intervals, for the
-  10 Hz sync stream) are reported and bridged
-  linearly, a gap > :data:`MAX_BRIDGE_GAP_S` inside the frame span or a stream that does not
+  is a dropped record (warning), so is a truncated record (a data file without its 30 fields);
+  gaps > :data:`REPORT_GAP_S` (or 1.5 record intervals, for the 10 Hz sync stream) are reported
+  and bridged linearly; a gap > :data:`MAX_BRIDGE_GAP_S` inside the frame span splits the
+  frames into valid segments (``KittiOdometry.segments``: no frame pair spans the gap; training
+  cuts its windows inside them, reported in ``imu_report.dropped``); a stream that does not
   cover the first/last frame is a :class:`DataFormatError`.  The validated stream is
   resampled with ``np.interp`` onto a uniform ``imu_rate_hz`` grid (the last sample is put
   exactly on the stream end if the grid misses it).
 * **Clock.** ``times_s`` are the odometry ``times.txt`` (seconds from the drive start).  The
-  IMU clock is tied to it by the raw time of the first frame, raw frame ``start``: taken from
+  IMU clock is tied to it by the raw time of the first frame, raw frame ``start``, taken from
   ``image_02/timestamps.txt`` of the ``_sync`` drive (whose frame numbering the odometry table
-  uses), else of the ``_extract`` drive, else (warning) assumed to be the first OXTS stamp +
-  ``start`` mean frame intervals of ``times.txt``.
+  uses).  It is never guessed: without that file the caller must give ``clock_offset_s`` (raw
+  clock of frame ``start`` minus the first OXTS stamp, s; config ``data.kitti_clock_offset_s``),
+  else :class:`DataFormatError` names the file to download (a guess from the mean frame
+  interval was 0.31 s off on a real drive).
 * **Attitude.** The world is the first camera, not gravity aligned: AGE starts, as for every
   source, from the gravity direction of the first IMU samples (``Sequence.initial_attitude``).
 """
@@ -89,6 +100,9 @@ MAX_BRIDGE_GAP_S = 0.5
 IMU_MARGIN_S = 1.0
 #: raw image timestamps and times.txt may disagree this much (s) over the sequence before a warning
 CLOCK_MISMATCH_WARN_S = 0.05
+#: the 10 Hz synced OXTS may start / end this far (s) inside the first / last frame (its stamps jitter
+#: a few ms around the frames'); the stream is held constant over that bit
+SYNC_JITTER_S = 0.02
 
 _STAMP = re.compile(r"^(\d{4}-\d{2}-\d{2} \d{2}:\d{2}:\d{2})(?:\.(\d{1,9}))?$")
 
@@ -104,11 +118,15 @@ class KittiImuReport:
     num_unsorted: int = 0  # records out of time order (sorted)
     num_duplicates: int = 0  # records with a repeated stamp (dropped)
     num_missing_files: int = 0  # timestamp lines without their data file (dropped records)
+    num_truncated: int = 0  # data files without their 30 fields (dropped records)
     gaps: list[tuple[float, float]] = field(default_factory=list)  # (start t_s, length s), > REPORT_GAP_S
+    #: what was cut out: one line per unbridged gap (frames on each side, the pair dropped)
+    dropped: list[str] = field(default_factory=list)
 
     @property
     def clean(self) -> bool:
-        return not (self.num_unsorted or self.num_duplicates or self.num_missing_files or self.gaps)
+        return not (self.num_unsorted or self.num_duplicates or self.num_missing_files or self.num_truncated
+                    or self.gaps)
 
 
 def parse_kitti_timestamp(text: str, path: Path, line: int) -> int:
@@ -152,8 +170,10 @@ def kitti_T_body_cam(date_dir: Path) -> NDArray[np.float64]:
     T_cam_velo = read_rigid_calib(date_dir / "calib_velo_to_cam.txt")
     T_rect = np.eye(4)
     c2c = date_dir / "calib_cam_to_cam.txt"
-    if c2c.is_file():
-        T_rect[:3, :3] = _calib_value(read_calib_keys(c2c), "R_rect_00", 9, c2c).reshape(3, 3)
+    if not c2c.is_file():  # never the identity: R_rect_00 rotates the poses' frame (< 1 deg, but a bias)
+        raise DataFormatError(f"missing calib_cam_to_cam.txt (R_rect_00, the rectification of cam0, the poses' "
+                              f"frame): download the day's calibration {date_dir.name}_calib", c2c)
+    T_rect[:3, :3] = _calib_value(read_calib_keys(c2c), "R_rect_00", 9, c2c).reshape(3, 3)
     return se3_inverse(T_rect @ T_cam_velo @ T_velo_imu)
 
 
@@ -172,8 +192,9 @@ def _find_drive(raw_root: Path, date: str, drive: str) -> tuple[Path, str]:
         return ext, "extract"
     sync = date_dir / f"{date}_drive_{drive}_sync"
     if (sync / "oxts").is_dir():
-        warnings.warn(f"{sync}: using the 10 Hz synced OXTS (the ~100 Hz '_extract' drive is absent); "
-                      "the IMU windows are interpolated from 1 sample a frame", stacklevel=3)
+        warnings.warn(f"{sync}: using the 10 Hz synced OXTS (the ~100 Hz '_extract' drive, the documented "
+                      "default, is absent): the samples of each frame pair are interpolated from 2 real "
+                      "records", stacklevel=3)
         return sync, "sync"
     raise DataFormatError(f"missing OXTS: neither {ext.name}/oxts nor {sync.name}/oxts exists", date_dir)
 
@@ -190,13 +211,22 @@ def read_oxts(drive_dir: Path, report: KittiImuReport) -> tuple[NDArray[np.int64
         if not p.is_file():
             report.num_missing_files += 1
             continue
-        rows, lines = read_rows(p, OXTS_NUM_FIELDS)
+        try:
+            rows, lines = read_rows(p, OXTS_NUM_FIELDS)
+        except DataFormatError as e:
+            if "fields" not in str(e) and "no data rows" not in str(e):
+                raise
+            report.num_truncated += 1  # a truncated record (interrupted copy): dropped like a missing one
+            report.dropped.append(f"{p.name}: truncated OXTS record ({e.args[0] if e.args else e})")
+            continue
         if len(rows) != 1:
             raise DataFormatError(f"an OXTS record holds one line, got {len(rows)}", p, lines[1])
         v = parse_floats(p, rows, lines)[0]
         keep_t.append(t)
         keep_v.append(v[list(OXTS_GYRO_COLS + OXTS_ACC_COLS)])
         keep_ln.append(ln)
+    if report.num_truncated:
+        warnings.warn(f"{data_dir}: {report.num_truncated} truncated OXTS records (dropped, skipped)", stacklevel=3)
     if report.num_missing_files:
         warnings.warn(f"{data_dir}: {report.num_missing_files} OXTS records have a timestamp but no data file "
                       "(dropped records, skipped)", stacklevel=3)
@@ -224,14 +254,22 @@ def read_oxts(drive_dir: Path, report: KittiImuReport) -> tuple[NDArray[np.int64
 
 
 def _raw_time_of_frame(drive_dir: Path, start: int, times: NDArray, oxts_t0_ns: int,
-                       n: int) -> tuple[int, str]:
-    """Raw clock (ns) of the first odometry frame, and how it was found."""
+                       n: int, clock_offset_s: float | None = None) -> tuple[int, str]:
+    """Raw clock (ns) of the first odometry frame, and how it was found (never guessed: see the docstring)."""
     date_dir = drive_dir.parent
     stem = drive_dir.name.rsplit("_", 1)[0]
-    for kind in ("sync", "extract"):
-        p = date_dir / f"{stem}_{kind}" / "image_02" / "timestamps.txt"
-        if not p.is_file():
-            continue
+    p = date_dir / f"{stem}_sync" / "image_02" / "timestamps.txt"
+    if clock_offset_s is not None:
+        if not np.isfinite(clock_offset_s):
+            raise InputError(f"clock_offset_s must be a finite number of seconds, got {clock_offset_s!r}")
+        return oxts_t0_ns + int(round(float(clock_offset_s) * 1e9)), f"offset {float(clock_offset_s):+.6f} s (given)"
+    if not p.is_file():
+        raise DataFormatError(
+            f"no camera clock for the odometry frames: {p} is missing (download the raw drive {stem}_sync, whose "
+            "image_02/timestamps.txt ties times.txt to the OXTS clock), or give the offset explicitly "
+            "(config data.kitti_clock_offset_s: raw time of the first odometry frame minus the first OXTS "
+            "stamp, s); it is never guessed", p)
+    for kind in ("sync",):
         ts, lines = read_kitti_timestamps(p)
         if ts.size <= start:
             raise DataFormatError(f"raw frame {start} (first frame of the odometry sequence) is not in the "
@@ -243,9 +281,7 @@ def _raw_time_of_frame(drive_dir: Path, start: int, times: NDArray, oxts_t0_ns: 
                 warnings.warn(f"{p}: raw frames {start}-{last} span {span_raw:.3f} s but times.txt spans "
                               f"{times[-1] - times[0]:.3f} s", stacklevel=4)
         return int(ts[start]), f"image_02 ({kind})"
-    warnings.warn(f"{drive_dir}: no image_02/timestamps.txt; assuming the first odometry frame is "
-                  f"{start} mean frame intervals after the first OXTS record", stacklevel=4)
-    return oxts_t0_ns + int(round(start * float(np.mean(np.diff(times))) * 1e9)), "assumed"
+    raise AssertionError("unreachable")
 
 
 def _resample(t_s: NDArray, vals: NDArray, t_lo: float, t_hi: float, rate_hz: float) -> NDArray[np.float64]:
@@ -271,7 +307,8 @@ def _depth_files(seq_dir: Path, frame_files: list[Path]) -> list[Path] | None:
     for f in frame_files:
         cands = [d / (f.stem + ext) for ext in (".npy", ".png") if (d / (f.stem + ext)).is_file()]
         if not cands:
-            raise DataFormatError(f"no depth map for image {f.name} (expected {f.stem}.npy or .png)", d)
+            raise DataFormatError(f"no depth map for image {f.name} (expected {f.stem}.npy or .png; "
+                                  "dbvio-depth kitti ROOT --source ... writes them, resumably)", d)
         out.append(cands[0])
     return out
 
@@ -293,14 +330,18 @@ class KittiOdometry:
     imu_report: KittiImuReport
     time_origin_ns: int
     start: int
+    #: ``[(a, b), ...]``: frame ranges ``a <= i < b`` whose pairs the IMU covers without an unbridged gap
+    segments: list[tuple[int, int]] = field(default_factory=list)
 
 
 def read_kitti_odometry(odometry_root: str | Path, seq_id: str | int, raw_root: str | Path | None = None,
-                        imu_rate_hz: float = 100.0, poses: bool = True) -> KittiOdometry:
+                        imu_rate_hz: float = 100.0, poses: bool = True,
+                        clock_offset_s: float | None = None) -> KittiOdometry:
     """Read KITTI odometry sequence ``seq_id`` with its raw-drive IMU (see the module docstring).
 
     One reader for training (``dbvio_train.data.kitti.load_kitti`` wraps it into a ``Sequence``)
-    and ``dbvio-run`` (``poses=False``: ground truth is not needed to run).
+    and ``dbvio-run`` (``poses=False``: ground truth is not needed to run).  ``clock_offset_s``:
+    the camera-IMU tie when the ``_sync`` drive's ``image_02/timestamps.txt`` is not there.
     """
     root = Path(odometry_root)
     sid = f"{int(seq_id):02d}" if str(seq_id).strip().isdigit() else str(seq_id).strip()
@@ -347,31 +388,57 @@ def read_kitti_odometry(odometry_root: str | Path, seq_id: str | int, raw_root: 
     T_bc = kitti_T_body_cam(drive_dir.parent)
     report = KittiImuReport(drive_dir=drive_dir, source=source, clock="")
     oxts_ns, oxts_vals = read_oxts(drive_dir, report)
-    t0_ns, report.clock = _raw_time_of_frame(drive_dir, start, times, int(oxts_ns[0]), n)
+    t0_ns, report.clock = _raw_time_of_frame(drive_dir, start, times, int(oxts_ns[0]), n, clock_offset_s)
     origin_ns = t0_ns - int(round(times[0] * 1e9))  # raw clock of times.txt's zero
     t_imu = (oxts_ns - origin_ns) * 1e-9
     ts_path = drive_dir / "oxts" / "timestamps.txt"
-    if t_imu[0] > times[0] + 1e-3 or t_imu[-1] < times[-1] - 1e-3:
+    tol = SYNC_JITTER_S if source == "sync" else 1e-3  # the synced stream's stamps jitter around the frames'
+    if t_imu[0] > times[0] + tol or t_imu[-1] < times[-1] - tol:
         raise DataFormatError(f"the IMU does not cover the frames: OXTS spans [{t_imu[0]:.3f}, {t_imu[-1]:.3f}] s, "
                               f"frames [{times[0]:.3f}, {times[-1]:.3f}] s (times.txt clock)", ts_path)
     dt = np.diff(t_imu)
     # the 10 Hz synced stream's ~0.104 s record spacing is its rate, not a gap
     report_gap_s = max(REPORT_GAP_S, 1.5 * float(np.median(dt)))
+    pair_ok = np.ones(max(n - 1, 0), dtype=bool)
     for j in np.flatnonzero(dt > report_gap_s):
         report.gaps.append((float(t_imu[j]), float(dt[j])))
         if dt[j] > MAX_BRIDGE_GAP_S and t_imu[j + 1] > times[0] and t_imu[j] < times[-1]:
-            raise DataFormatError(f"IMU gap of {dt[j]:.3f} s at t={t_imu[j]:.3f} s does not cover the frame "
-                                  f"interval (> {MAX_BRIDGE_GAP_S} s is not interpolated)", ts_path)
+            # not interpolated: every frame pair overlapping the hole is cut out (segments either side)
+            bad = (times[1:] > t_imu[j]) & (times[:-1] < t_imu[j + 1])
+            pair_ok &= ~bad
+            idx = np.flatnonzero(bad)
+            report.dropped.append(f"IMU gap of {dt[j]:.3f} s at t={t_imu[j]:.3f} s ({ts_path}): frame pairs "
+                                  f"{idx[0]}-{idx[-1] + 1} dropped (> {MAX_BRIDGE_GAP_S} s is not interpolated)")
     if report.gaps:
         warnings.warn(f"{ts_path}: {len(report.gaps)} OXTS gaps > {report_gap_s:.3f} s (longest "
-                      f"{max(g[1] for g in report.gaps):.3f} s), bridged by linear interpolation", stacklevel=2)
+                      f"{max(g[1] for g in report.gaps):.3f} s), bridged by linear interpolation where "
+                      f"<= {MAX_BRIDGE_GAP_S} s", stacklevel=2)
+    segments = valid_segments(pair_ok, n)
+    if not pair_ok.all():
+        warnings.warn(f"{seq_dir}: split into {len(segments)} valid segment(s) {segments} (frame ranges); "
+                      + "; ".join(report.dropped), stacklevel=2)
     t_lo = max(t_imu[0], times[0] - IMU_MARGIN_S)
     t_hi = min(t_imu[-1], times[-1] + IMU_MARGIN_S)
+    if source == "sync":  # within the jitter tolerance: the stream held constant to the first / last frame
+        t_lo, t_hi = min(t_lo, times[0]), max(t_hi, times[-1])
     imu = _resample(t_imu, oxts_vals, t_lo, t_hi, float(imu_rate_hz))
 
     depth_files = _depth_files(seq_dir, frame_files)
     return KittiOdometry(sid, seq_dir, frame_files, times, T_wc, imu, T_bc, K, first.shape[:2],
-                         _depth_files(seq_dir, frame_files), report, origin_ns, start)
+                         depth_files, report, origin_ns, start, segments)
+
+
+def valid_segments(pair_ok: NDArray[np.bool_], n: int) -> list[tuple[int, int]]:
+    """Frame ranges ``[(a, b), ...]`` (``a <= i < b``, at least 2 frames) joined by valid pairs only."""
+    out, a = [], 0
+    for i, ok in enumerate(np.asarray(pair_ok, dtype=bool)):
+        if not ok:
+            if i + 1 - a >= 2:
+                out.append((a, i + 1))
+            a = i + 1
+    if n - a >= 2:
+        out.append((a, n))
+    return out
 
 
 def is_kitti_sequence(path: str | Path) -> bool:
@@ -399,6 +466,7 @@ class KittiSequence:
         self.frame_times_ns = np.rint(k.times_s * 1e9).astype(np.int64)
         self.imu = k.imu
         self.depth_files = k.depth_files
+        self.image_size = k.image_size
         right = [self.root / "image_3" / f.name for f in k.frame_files]
         self.right_files = right if all(p.is_file() for p in right) else None
         st = read_kitti_calib(self.root / "calib.txt", k.image_size)
@@ -421,7 +489,7 @@ class KittiSequence:
     def load_depth(self, i: int) -> NDArray[np.float32] | None:
         from .formats import read_depth_file
 
-        return None if self.depth_files is None else read_depth_file(self.depth_files[i])
+        return None if self.depth_files is None else read_depth_file(self.depth_files[i], self.image_size)
 
     def imu_blocks(self, time_offset_s: float = 0.0):
         from .euroc_reader import EurocSequence

@@ -89,11 +89,8 @@ def _fixture_with(tmp_path, v102_lines, edit):
     [
         (lambda m: (m / "imu0" / "data.csv").unlink(), "missing"),
         (lambda m: __import__("shutil").rmtree(m / "cam0"), "missing"),
-        (lambda m: (m / "imu0" / "data.csv").write_text((m / "imu0" / "data.csv").read_text() + "123,1,2\n"), "truncated"),
         (lambda m: (m / "imu0" / "data.csv").write_text((m / "imu0" / "data.csv").read_text().replace(",0.02,", ",nan,", 1)), "NaN"),
         (lambda m: (m / "imu0" / "data.csv").write_text((m / "imu0" / "data.csv").read_text() + "5,0,0,0,9.8,0,0\n"), "increasing"),
-        (lambda m: (m / "imu0" / "data.csv").write_text("\n".join(
-            l for i, l in enumerate((m / "imu0" / "data.csv").read_text().splitlines()) if not 8 < i < 30) + "\n"), "IMU gap"),
     ],
 )
 def test_load_euroc_errors_name_file_and_line(tmp_path, v102_lines, edit, match):
@@ -110,3 +107,76 @@ def test_corrupt_image_is_reported(tmp_path, v102_lines):
     seq.frame_files[1].write_bytes(b"not a png")
     with pytest.raises(DataFormatError, match="decode"):
         seq.load_rgb(1)
+
+
+def test_gaps_and_truncated_records_split_into_valid_segments(tmp_path, v102_lines):
+    """An IMU hole, a GT hole and a truncated row cut the sequence where they are; nothing spans them."""
+    import warnings
+
+    from dbvio_train.data.sequence import split_segments
+
+    root = tmp_path / "g"
+    cam_ts = _write_fixture(root, v102_lines, n_frames=9)
+    full = load_euroc(root)
+    imu = root / "mav0" / "imu0" / "data.csv"
+    lines = imu.read_text().splitlines()
+    t_imu = [int(l.split(",")[0]) for l in lines[1:]]
+    # IMU hole over frame pair (1, 2) of the loaded frames; one truncated IMU row elsewhere
+    t1, t2 = full.frame_files[1].stem, full.frame_files[2].stem
+    keep = [lines[0]] + [l for l, t in zip(lines[1:], t_imu) if not int(t1) < t < int(t2)]
+    keep[-3] = ",".join(keep[-3].split(",")[:4])
+    imu.write_text("\n".join(keep) + "\n")
+    with pytest.warns(UserWarning, match="valid segment") as w:
+        seq = load_euroc(root)
+    msgs = " ".join(str(x.message) for x in w)
+    assert "IMU gap" in msgs and f"{imu}:" in msgs and "truncated" in msgs
+    assert seq.segments[0] == (0, 2) and seq.segments[1][0] == 2
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        parts = split_segments(seq, min_frames=2)
+    assert [len(p) for p in parts] == [b - a for a, b in seq.segments]
+    np.testing.assert_allclose(parts[1].relative_pose_labels(), seq.relative_pose_labels()[2:seq.segments[1][1] - 1],
+                               atol=1e-12)
+    # a GT hole longer than MAX_GT_GAP_S drops the frames inside it
+    root2 = tmp_path / "h"
+    gt = [l for l in v102_lines]
+    gt_ns = [int(l.split(",")[0]) for l in gt]
+    hole = [l for l, t in zip(gt, gt_ns) if not gt_ns[30] < t < gt_ns[30] + 150_000_000]
+    _write_fixture(root2, hole, n_frames=9)
+    with pytest.warns(UserWarning, match="ground truth gap"):
+        seq2 = load_euroc(root2)
+    assert len(seq2.segments) == 2 and sum(b - a for a, b in seq2.segments) < len(seq2)
+
+
+def test_distorted_cam0_is_remapped_by_the_runtime_camera_model(tmp_path, v102_lines):
+    """EuRoC cam0 (radtan, k1 = -0.28): training frames are CameraRemap(cam0, pinhole virtual camera) output,
+    the map dbvio-run applies with the manifest camera rig_meta records."""
+    pytest.importorskip("torch")
+    from dbvio_runtime.camera import CameraRemap
+    from dbvio_runtime.preprocess import preprocess_rgb
+    from dbvio_train.data.rig import rig_meta
+    from dbvio_train.data.windows import VioWindowDataset
+    from dbvio_runtime.preprocess import DepthNormalisation
+
+    root = tmp_path / "d"
+    _write_fixture(root, v102_lines)
+    y = root / "mav0" / "cam0" / "sensor.yaml"
+    y.write_text(y.read_text() + "distortion_model: radial-tangential\n"
+                 "distortion_coefficients: [-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05]\n")
+    rng = np.random.default_rng(0)
+    for f in sorted((root / "mav0" / "cam0" / "data").glob("*.png")):
+        cv2.imwrite(str(f), rng.integers(0, 255, (12, 16), np.uint8))
+    seq = load_euroc(root)
+    assert seq.camera.distortion == "radtan" and seq.virtual_camera.distortion == "none"
+    meta = rig_meta([seq], 8, 8, DepthNormalisation())
+    assert meta["camera"]["distortion"] == "none"  # the manifest's camera: pinhole
+    from dbvio_runtime.camera import CameraModel
+
+    virt = CameraModel(8, 8, *np.array(meta["camera"]["K"])[[0, 1, 0, 1], [0, 1, 2, 2]])
+    runtime = CameraRemap(seq.camera, virt)  # what the Odometer builds from the manifest
+    ds = VioWindowDataset([seq], seq_len=2, k=4, height=8, width=8, use_depth=False)
+    want = preprocess_rgb(runtime.frame(seq.load_rgb(1)), 8, 8)
+    np.testing.assert_array_equal(ds[0]["rgb"][1].numpy(), want)
+    assert not np.array_equal(want, preprocess_rgb(seq.load_rgb(1), 8, 8))  # the remap did something
+    plain = load_euroc(root, undistort=False)
+    assert not hasattr(plain, "virtual_camera")

@@ -73,8 +73,9 @@ def write_fixture(root: Path, gt_rows: list[str], gt_times: np.ndarray, seq_id: 
 
     day = root / "raw" / date
     drive_dir = day / f"{date}_drive_{drive}_extract"
+    sync_dir = day / f"{date}_drive_{drive}_sync"  # the camera clock: <drive>_sync/image_02/timestamps.txt
     (drive_dir / "oxts" / "data").mkdir(parents=True)
-    (drive_dir / "image_02").mkdir()
+    (sync_dir / "image_02").mkdir(parents=True)
     _rigid(day / "calib_imu_to_velo.txt", T_VELO_IMU)
     _rigid(day / "calib_velo_to_cam.txt", T_CAM_VELO)
     (day / "calib_cam_to_cam.txt").write_text("calib_time: 09-Jan-2012 14:00:15\ncorner_dist: 9.950000e-02\n"
@@ -82,7 +83,7 @@ def write_fixture(root: Path, gt_rows: list[str], gt_times: np.ndarray, seq_id: 
     # raw image clock: frames before `start` at ~10.36 Hz, then the odometry frames on times.txt
     pre = [T0_NS - int(round((start - j) * 0.1036e9)) for j in range(start)]
     img_ns = pre + [T0_NS + int(round(t * 1e9)) for t in gt_times]
-    (drive_dir / "image_02" / "timestamps.txt").write_text("".join(_stamp(t) + "\n" for t in img_ns))
+    (sync_dir / "image_02" / "timestamps.txt").write_text("".join(_stamp(t) + "\n" for t in img_ns))
 
     # ~100 Hz OXTS with jitter, a 0.15 s gap, a dropped record (stamp, no file), a swapped pair, a duplicate
     rng = np.random.default_rng(5)
@@ -105,7 +106,8 @@ def write_fixture(root: Path, gt_rows: list[str], gt_times: np.ndarray, seq_id: 
         if i != dropped:
             (drive_dir / "oxts" / "data" / f"{i:010d}.txt").write_text(_oxts_line((ns[j] - T0_NS) * 1e-9))
     (drive_dir / "oxts" / "timestamps.txt").write_text("".join(lines))
-    return {"odometry": root / "dataset", "raw": root / "raw", "drive": drive_dir, "seq": seq, "day": day}
+    return {"odometry": root / "dataset", "raw": root / "raw", "drive": drive_dir, "seq": seq, "day": day,
+            "sync": sync_dir}
 
 
 @pytest.fixture
@@ -156,7 +158,7 @@ def test_load_kitti_fixture(tmp_path, kitti00, seq_id):
     np.testing.assert_allclose(imu[:, 4:7], acc_true(imu[:, 0]), atol=1e-9)
     assert np.all(np.abs(imu[:, 4:7]) < 20) and np.all(np.abs(imu[:, 1:4]) < 1)  # af/al/au, wf/wl/wu unused
     rep = seq.imu_report
-    assert (rep.source, rep.clock) == ("extract", "image_02 (extract)")
+    assert (rep.source, rep.clock) == ("extract", "image_02 (sync)")
     assert (rep.num_unsorted, rep.num_duplicates, rep.num_missing_files) == (1, 1, 1)
     assert len(rep.gaps) == 1 and 0.14 < rep.gaps[0][1] < 0.17
     assert any("gap" in m for m in msgs) and any("sorted" in m for m in msgs) and any("duplicate" in m for m in msgs)
@@ -171,32 +173,63 @@ def test_load_kitti_fixture(tmp_path, kitti00, seq_id):
     assert seq.age_phi(10).shape == (N_FRAMES - 1, 11, 3)
 
 
-def test_unrectified_extrinsic_without_cam_to_cam(tmp_path, kitti00):
+def test_missing_cam_to_cam_is_an_error_not_identity(tmp_path, kitti00):
     paths = write_fixture(tmp_path, *kitti00)
     (paths["day"] / "calib_cam_to_cam.txt").unlink()
-    seq, _ = _load(paths)
-    np.testing.assert_allclose(seq.T_bc, se3_inverse(T_CAM_VELO @ T_VELO_IMU), atol=1e-12)
+    _expect(paths, "missing calib_cam_to_cam.txt", "calib_cam_to_cam.txt")
 
 
-def test_sync_drive_accepted_with_warning_and_assumed_clock(tmp_path, kitti00):
-    paths = write_fixture(tmp_path, *kitti00)
+def test_camera_imu_clock_is_never_guessed(tmp_path, kitti00):
+    """Without <drive>_sync/image_02/timestamps.txt: an error naming it, or the explicit offset."""
+    rows, times = kitti00
+    paths = write_fixture(tmp_path, rows, times)
+    (paths["sync"] / "image_02" / "timestamps.txt").unlink()
+    e = _expect(paths, "never guessed", "image_02")
+    assert "_sync" in str(e.path) and "kitti_clock_offset_s" in str(e)
+    # the explicit offset: frame 0 is 0.35 s after the first OXTS record (the fixture starts it at -0.35 s)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        seq = load_kitti(paths["odometry"], "00", raw_root=paths["raw"], clock_offset_s=0.35 + times[0])
+    assert seq.imu_report.clock.startswith("offset +0.35")
+    np.testing.assert_allclose(seq.imu[:, 1:4], gyro_true(seq.imu[:, 0]), atol=2e-6)
+    # the extract drive's own image timestamps do not count (its frame numbering is not the odometry's)
+    (paths["drive"] / "image_02").mkdir()
+    (paths["drive"] / "image_02" / "timestamps.txt").write_text(_stamp(T0_NS) + "\n")
+    _expect(paths, "never guessed", "_sync")
+
+
+def _sync_oxts(paths, times, jitter_ns):
+    """Replace the drive by the 10 Hz synced OXTS: one record per frame, stamped ``jitter_ns`` off it."""
     d = paths["drive"]
-    (d / "image_02" / "timestamps.txt").unlink()
-    # the synced stream: one OXTS record a frame (~10.4 Hz), from one frame before the first
-    t_rec = np.arange(-0.1036, kitti00[1][-1] + 0.15, 0.1036)
     for f in (d / "oxts" / "data").iterdir():
         f.unlink()
-    for i, t in enumerate(t_rec):
-        (d / "oxts" / "data" / f"{i:010d}.txt").write_text(_oxts_line(t))
-    (d / "oxts" / "timestamps.txt").write_text("".join(_stamp(T0_NS + int(round(t * 1e9))) + "\n" for t in t_rec))
-    d.rename(d.parent / d.name.replace("_extract", "_sync"))
+    t_rec = [T0_NS + int(round(t * 1e9)) + j for t, j in zip(times, jitter_ns)]
+    for i, ns in enumerate(t_rec):
+        (d / "oxts" / "data" / f"{i:010d}.txt").write_text(_oxts_line((ns - T0_NS) * 1e-9))
+    (d / "oxts" / "timestamps.txt").write_text("".join(_stamp(ns) + "\n" for ns in t_rec))
+    (paths["sync"] / "oxts").mkdir()
+    (d / "oxts").rename(paths["sync"] / "oxts")
+    d.rmdir()
+
+
+def test_sync_drive_accepted_within_its_jitter_with_a_warning(tmp_path, kitti00):
+    rows, times = kitti00
+    paths = write_fixture(tmp_path, rows, times)
+    # real synced OXTS is stamped a few ms off its frame: here 4 ms after the first, 3 ms before the last
+    jitter = np.zeros(len(times), np.int64)
+    jitter[0], jitter[-1], jitter[5] = 4_000_000, -3_000_000, 2_000_000
+    _sync_oxts(paths, times, jitter)
     seq, msgs = _load(paths)
     rep = seq.imu_report
-    assert rep.source == "sync" and rep.clock == "assumed" and rep.clean  # the 10 Hz spacing is no gap
-    assert any("10 Hz" in m for m in msgs) and any("assuming" in m for m in msgs)
-    # start = 0: frame 0 assumed at the first OXTS record (one frame before the true one)
-    np.testing.assert_allclose(seq.imu[0, 0], 0.0, atol=1e-9)
-    np.testing.assert_allclose(seq.imu[:, 1:4], gyro_true(seq.imu[:, 0] - 0.1036), atol=1e-6)
+    assert rep.source == "sync" and rep.clock == "image_02 (sync)" and rep.clean  # the 10 Hz spacing is no gap
+    assert any("10 Hz" in m and "2 real records" in m and "_extract" in m for m in msgs)
+    assert seq.imu[0, 0] <= times[0] and seq.imu[-1, 0] >= times[-1]
+    np.testing.assert_allclose(seq.imu[5:-5, 1:4], gyro_true(seq.imu[5:-5, 0]), atol=1e-4)
+    # beyond the jitter tolerance the stream does not cover the frames
+    paths = write_fixture(tmp_path / "b", rows, times)
+    jitter[0] = 60_000_000
+    _sync_oxts(paths, times, jitter)
+    _expect(paths, "does not cover the frames", "timestamps.txt")
 
 
 def test_bad_arguments(tmp_path):
@@ -248,8 +281,10 @@ def test_nan_rows_and_column_counts(tmp_path, kitti00):
     _expect(paths, "NaN", "poses", line=5)
     paths = write_fixture(tmp_path / "b", rows, times)
     f = paths["drive"] / "oxts" / "data" / "0000000007.txt"
-    f.write_text(" ".join(f.read_text().split()[:29]) + "\n")  # 29 of 30 fields
-    _expect(paths, "expected 30 fields, got 29", "0000000007.txt", line=1)
+    f.write_text(" ".join(f.read_text().split()[:29]) + "\n")  # 29 of 30 fields: a truncated record, dropped
+    seq, msgs = _load(paths)
+    assert seq.imu_report.num_truncated == 1 and any("0000000007.txt" in d for d in seq.imu_report.dropped)
+    assert any("truncated OXTS" in m for m in msgs)
     paths = write_fixture(tmp_path / "c", rows, times)
     f = paths["drive"] / "oxts" / "data" / "0000000009.txt"
     v = f.read_text().split()
@@ -282,16 +317,42 @@ def test_unequal_lengths_times_and_coverage(tmp_path, kitti00):
     _expect(paths, "invalid timestamp|is not", "timestamps.txt", line=4)
 
 
-def test_long_imu_gap_inside_frames_is_an_error(tmp_path, kitti00):
-    paths = write_fixture(tmp_path, *kitti00)
+def test_long_imu_gap_splits_the_drive_into_valid_segments(tmp_path, kitti00):
+    from dbvio_train.data.sequence import split_segments
+
+    rows, times = kitti00
+    paths = write_fixture(tmp_path, rows, times)
     ts = paths["drive"] / "oxts" / "timestamps.txt"
     lines = ts.read_text().splitlines()
-    # move every record from #100 on by +0.6 s: a 0.6 s hole in the middle of the frames
-    for i in range(100, len(lines)):
-        ns = parse_kitti_timestamp(lines[i], ts, i + 1) + 600_000_000
-        lines[i] = _stamp(ns)
-    ts.write_text("\n".join(lines) + "\n")
-    _expect(paths, "IMU gap of 0.6", "timestamps.txt")
+    # drop every record in a 0.6 s hole in the middle of the frames (their data files go too)
+    t = np.array([(parse_kitti_timestamp(l, ts, i + 1) - T0_NS) * 1e-9 for i, l in enumerate(lines)])
+    hole = (t > times[4] + 0.01) & (t < times[4] + 0.61)
+    data = paths["drive"] / "oxts" / "data"
+    files = sorted(data.glob("*.txt"))
+    keep = [i for i in range(len(lines)) if not hole[i]]
+    texts = {i: (data / f"{i:010d}.txt").read_text() for i in keep if (data / f"{i:010d}.txt").is_file()}
+    for f in files:
+        f.unlink()
+    for new, i in enumerate(keep):
+        if i in texts:
+            (data / f"{new:010d}.txt").write_text(texts[i])
+    ts.write_text("\n".join(lines[i] for i in keep) + "\n")
+    seq, msgs = _load(paths)
+    hole_lo, hole_hi = times[4] + 0.01, times[4] + 0.61
+    bad_pairs = [i for i in range(N_FRAMES - 1) if times[i + 1] > hole_lo and times[i] < hole_hi]
+    assert bad_pairs  # the hole covers whole frame pairs
+    assert seq.segments == [(0, bad_pairs[0] + 1), (bad_pairs[-1] + 1, N_FRAMES)]
+    assert any("IMU gap" in d for d in seq.imu_report.dropped) and any("valid segment" in m for m in msgs)
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        segs = split_segments(seq, min_frames=3)
+    assert [len(s) for s in segs] == [b - a for a, b in seq.segments if b - a >= 3]
+    assert any("keep" in str(x.message) for x in w)
+    for s, (a, b) in zip(segs, [r for r in seq.segments if r[1] - r[0] >= 3]):
+        np.testing.assert_allclose(s.times_s, times[a:b])
+        np.testing.assert_allclose(s.relative_pose_labels(), seq.relative_pose_labels()[a:b - 1])
+        assert s.imu[0, 0] <= s.times_s[0] and s.imu[-1, 0] >= s.times_s[-1]
+        np.testing.assert_array_equal(s.load_rgb(0), seq.load_rgb(a))
 
 
 def test_window_dataset_over_kitti(tmp_path, kitti00):
@@ -318,10 +379,10 @@ def test_precomputed_depth_maps_are_loaded_per_frame(tmp_path, kitti00):
     (seq_dir / "depth_2").mkdir()
     images = sorted((seq_dir / "image_2").glob("*.png"))
     for i, f in enumerate(images):
-        if i % 2:
-            np.save(seq_dir / "depth_2" / f"{f.stem}.npy", np.full((8, 16), 1.0 + i, np.float32))
+        if i % 2:  # one map per frame, in the frame's pixels (8 x 26)
+            np.save(seq_dir / "depth_2" / f"{f.stem}.npy", np.full((8, 26), 1.0 + i, np.float32))
         else:  # 16-bit millimetres
-            cv2.imwrite(str(seq_dir / "depth_2" / f"{f.stem}.png"), np.full((8, 16), 1000 * (1 + i), np.uint16))
+            cv2.imwrite(str(seq_dir / "depth_2" / f"{f.stem}.png"), np.full((8, 26), 1000 * (1 + i), np.uint16))
     seq, _ = _load(paths)
     assert seq.has_depth
     for i in (0, 1, 5):
@@ -329,3 +390,16 @@ def test_precomputed_depth_maps_are_loaded_per_frame(tmp_path, kitti00):
     (seq_dir / "depth_2" / f"{images[3].stem}.npy").unlink()
     with pytest.raises(DataFormatError, match=images[3].name):
         _load(paths)
+
+
+def test_depth_map_of_the_wrong_shape_names_the_file(tmp_path, kitti00):
+    paths = write_fixture(tmp_path, *kitti00)
+    seq_dir = Path(paths["odometry"]) / "sequences" / "00"
+    (seq_dir / "depth_2").mkdir()
+    for i, f in enumerate(sorted((seq_dir / "image_2").glob("*.png"))):
+        np.save(seq_dir / "depth_2" / f"{f.stem}.npy", np.full((8, 16) if i == 2 else (8, 26), 3.0, np.float32))
+    seq, _ = _load(paths)
+    assert seq.load_depth(1).shape == (8, 26)
+    with pytest.raises(DataFormatError, match=r"shape \(8, 16\).*\(8, 26\)") as e:
+        seq.load_depth(2)
+    assert e.value.path.name == "000002.npy"

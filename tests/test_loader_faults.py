@@ -128,7 +128,7 @@ def euroc_seq(tmp_path):
     return root
 
 
-@pytest.mark.parametrize("fault", ["gt_nan", "gt_truncated", "cam_truncated", "imu_cut_last_row", "gt_text"])
+@pytest.mark.parametrize("fault", ["gt_nan", "cam_truncated", "gt_text"])
 def test_training_euroc_text_faults_name_file_and_line(euroc_seq, fault):
     from dbvio_train.data.euroc import load_euroc
 
@@ -151,6 +151,27 @@ def test_training_euroc_text_faults_name_file_and_line(euroc_seq, fault):
     with pytest.raises(DataFormatError) as e:
         load_euroc(euroc_seq)
     assert e.value.path == csv and e.value.line == line, str(e.value)
+    FAULTS["injected"] += 1
+
+
+@pytest.mark.parametrize("fault", ["gt_truncated", "imu_cut_last_row"])
+def test_training_euroc_truncated_records_are_dropped_and_reported(euroc_seq, fault):
+    """A truncated IMU / GT row is dropped (the sequence splits where that leaves a hole), named by file:line."""
+    from dbvio_train.data.euroc import load_euroc
+
+    mav = euroc_seq / "mav0"
+    if fault == "gt_truncated":
+        csv, line = mav / "state_groundtruth_estimate0" / "data.csv", 6
+        _rewrite_line(csv, line, lambda s: ",".join(s.split(",")[:5]))
+    else:
+        csv = mav / "imu0" / "data.csv"
+        text = csv.read_text().rstrip("\n")
+        csv.write_text(text[: text.rindex(",")])  # the file ends mid-row (6 of 7 fields)
+        line = len(text.splitlines())
+    with pytest.warns(UserWarning, match="truncated") as w:
+        seq = load_euroc(euroc_seq)
+    assert any(f"{csv}:{line}:" in str(x.message) for x in w)
+    assert any(f"{csv}:{line}:" in d for d in seq.dropped) and len(seq) >= 2
     FAULTS["injected"] += 1
 
 

@@ -7,7 +7,19 @@
   when not identity, is taken out: ``T_bc = inv(T_BS_imu) @ T_BS_cam``).
 * GT is interpolated to the image times (position linear, rotation slerp) and the frames are
   trimmed to where GT and IMU both cover them (EuRoC's GT starts after the images).
-* optional depth0/data.csv + ``.npy`` (float32 metres) or 16-bit ``.png`` (millimetres).
+* Gaps and broken records split, never reject: a frame whose GT samples are more than
+  :data:`MAX_GT_GAP_S` apart, a frame pair whose IMU has a hole longer than 5 sample intervals,
+  and truncated IMU / GT rows (dropped, so they may make such a hole) cut the sequence into valid
+  segments (``seq.segments``; :func:`~dbvio_train.data.sequence.split_segments` makes them
+  sequences, so no window spans a gap); what was cut is in ``seq.dropped`` and a warning.
+* optional depth0/data.csv + ``.npy`` (float32 metres) or 16-bit ``.png`` (millimetres), one per
+  frame, in the frame's shape (else an error naming the file); ``depth0/dbvio_depth.json``
+  (written by ``dbvio-depth``) is ``seq.depth_provenance``.
+* Distortion: cam0 is a radtan camera (k1 = -0.28).  With ``undistort`` (default) the training
+  frames are remapped into the pinhole ``seq.virtual_camera`` (cam0's K, no distortion) by the
+  runtime's :class:`dbvio_runtime.camera.CameraRemap` (``VioWindowDataset``), which is the camera
+  the manifest then records -- so ``dbvio-run`` applies the very same map to cam0 and the network
+  sees identical pixels in training and deployment.
 """
 
 from __future__ import annotations
@@ -44,8 +56,15 @@ def interpolate_poses(t_query_ns: np.ndarray, t_ns: np.ndarray, T: np.ndarray) -
     return se3_from_rt(R0 @ so3_exp(dR * f), p)
 
 
-def load_euroc(seq_dir: str | Path, name: str | None = None, cache_images: bool = False) -> Sequence:
+def load_euroc(seq_dir: str | Path, name: str | None = None, cache_images: bool = False,
+               undistort: bool = True) -> Sequence:
     """Read one EuRoC ASL sequence folder (the one holding ``mav0``, or ``mav0`` itself)."""
+    import warnings
+
+    from dbvio_runtime.camera import CameraModel
+    from dbvio_runtime.depth_provenance import read_depth_manifest
+    from dbvio_runtime.kitti_reader import valid_segments
+
     root = Path(seq_dir)
     mav = root if root.name == "mav0" else root / "mav0"
     require_dir(mav, "mav0 folder")
@@ -59,11 +78,16 @@ def load_euroc(seq_dir: str | Path, name: str | None = None, cache_images: bool 
     K, (h, w) = camera.K, camera.size_hw
 
     imu_csv = require_file(imu_dir / "data.csv")
-    rows, lines_imu = read_rows(imu_csv, 7, delimiter=",")
+    dropped: list[str] = []
+    bad_rows: list[tuple[int, str]] = []
+    rows, lines_imu = read_rows(imu_csv, 7, delimiter=",", dropped=bad_rows)
+    dropped += [f"{imu_csv}:{ln}: {why}, dropped" for ln, why in bad_rows]
     imu_ns = parse_ns(imu_csv, rows, lines_imu)
     imu_vals = parse_floats(imu_csv, rows, lines_imu, start_col=1)
     gt_csv = require_file(gt_dir / "data.csv")
-    rows, lines = read_rows(gt_csv, 8, delimiter=",", min_cols=True)
+    bad_rows = []
+    rows, lines = read_rows(gt_csv, 8, delimiter=",", min_cols=True, dropped=bad_rows)
+    dropped += [f"{gt_csv}:{ln}: {why}, dropped" for ln, why in bad_rows]
     gt_ns = parse_ns(gt_csv, rows, lines)
     gt = parse_floats(gt_csv, rows, lines, start_col=1)
     T_wb = se3_from_rt(quat_wxyz_to_matrix(gt[:, 3:7]), gt[:, 0:3])
@@ -78,19 +102,27 @@ def load_euroc(seq_dir: str | Path, name: str | None = None, cache_images: bool 
     t_frames = cam_ts[idx]
     j = np.clip(np.searchsorted(gt_ns, t_frames, side="right") - 1, 0, len(gt_ns) - 2)
     gaps = (gt_ns[j + 1] - gt_ns[j]) * 1e-9
-    if np.any(gaps > MAX_GT_GAP_S):
-        b = int(np.argmax(gaps > MAX_GT_GAP_S))
-        raise DataFormatError(f"ground truth gap of {gaps[b]:.3f} s around frame t={t_frames[b]} ns "
-                              f"(> {MAX_GT_GAP_S} s)", gt_csv, lines[j[b]])
+    frame_ok = gaps <= MAX_GT_GAP_S  # a frame inside a GT hole has no pose to learn
+    for b in np.flatnonzero(~frame_ok):
+        dropped.append(f"{gt_csv}:{lines[j[b]]}: ground truth gap of {gaps[b]:.3f} s (> {MAX_GT_GAP_S} s) around "
+                       f"frame t={t_frames[b]} ns, frame dropped")
+    pair_ok = frame_ok[:-1] & frame_ok[1:]
     inside = np.flatnonzero((imu_ns >= t_frames[0]) & (imu_ns <= t_frames[-1]))
     if inside.size > 2:
         lo, hi = max(inside[0] - 1, 0), min(inside[-1] + 1, len(imu_ns) - 1)
         dt = np.diff(imu_ns[lo : hi + 1])
         limit = max(5 * np.median(dt), 1)
-        if np.any(dt > limit):
-            b = int(np.argmax(dt > limit)) + lo
-            raise DataFormatError(f"IMU gap of {dt[b - lo] * 1e-9:.4f} s: the IMU does not cover the frame interval "
-                                  f"around t={imu_ns[b]} ns", imu_csv, lines_imu[b + 1])
+        for b in np.flatnonzero(dt > limit) + lo:
+            bad = (t_frames[1:] > imu_ns[b]) & (t_frames[:-1] < imu_ns[b + 1])  # pairs overlapping the hole
+            pair_ok &= ~bad
+            dropped.append(f"{imu_csv}:{lines_imu[b + 1]}: IMU gap of {(imu_ns[b + 1] - imu_ns[b]) * 1e-9:.4f} s "
+                           f"at t={imu_ns[b]} ns, {int(bad.sum())} frame pair(s) dropped")
+    segments = valid_segments(pair_ok, len(t_frames))
+    if not segments:
+        raise DataFormatError(f"no two consecutive frames are free of gaps ({'; '.join(dropped)})", gt_csv)
+    if dropped:
+        warnings.warn(f"{root}: split into {len(segments)} valid segment(s) {segments}: " + "; ".join(dropped),
+                      stacklevel=2)
     T_wc = interpolate_poses(t_frames, gt_ns, T_wb) @ T_bc
     # times relative to the first IMU sample keep float64 seconds at ns precision
     t0_ns = int(imu_ns[0])
@@ -107,7 +139,7 @@ def load_euroc(seq_dir: str | Path, name: str | None = None, cache_images: bool 
         if missing:
             raise DataFormatError(f"no depth for frame timestamp {missing[0]} ns ({len(missing)} frames)", dep / "data.csv")
         depth_files = [by_ts[int(t)] for t in t_frames]
-        depth_loader = lambda i: read_depth_file(depth_files[i])  # noqa: E731
+        depth_loader = lambda i: read_depth_file(depth_files[i], (h, w))  # noqa: E731
 
     seq = Sequence(
         name=name or root.name,
@@ -123,5 +155,11 @@ def load_euroc(seq_dir: str | Path, name: str | None = None, cache_images: bool 
     )
     seq.time_origin_ns = t0_ns
     seq.frame_files = frame_files
-    seq.camera = camera  # with its distortion: the manifest's virtual camera (dbvio_train.data.rig)
+    seq.camera = camera  # the real cam0, with its distortion
+    if undistort and camera.distortion != "none":
+        # the network's camera: cam0's K without distortion; frames reach it through the runtime's remap
+        seq.virtual_camera = CameraModel.pinhole(K, (h, w), source=f"{cam / 'sensor.yaml'} (undistorted)")
+    seq.segments = segments
+    seq.dropped = dropped
+    seq.depth_provenance = read_depth_manifest(dep) if depth_loader is not None else None
     return seq

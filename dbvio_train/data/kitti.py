@@ -72,13 +72,19 @@ def load_kitti(
     imu_rate_hz: float = 100.0,
     name: str | None = None,
     cache_images: bool = False,
+    clock_offset_s: float | None = None,
 ) -> Sequence:
     """Read KITTI odometry sequence ``seq_id`` with its raw-drive IMU (see the module docstring).
 
     The result also carries ``imu_report`` (:class:`KittiImuReport`), ``time_origin_ns`` (raw
-    clock of ``times_s == 0``), ``frame_files`` and ``raw_frames`` (raw frame index per frame).
+    clock of ``times_s == 0``), ``frame_files``, ``raw_frames`` (raw frame index per frame),
+    ``segments`` (frame ranges no IMU gap crosses: :func:`~dbvio_train.data.sequence.split_segments`
+    cuts them) and ``depth_provenance`` (the ``dbvio-depth`` manifest of ``depth_2``, or None).
+    ``clock_offset_s``: the camera-IMU tie when the ``_sync`` drive's image timestamps are absent.
     """
-    k = read_kitti_odometry(odometry_root, seq_id, raw_root, imu_rate_hz)
+    from dbvio_runtime.depth_provenance import read_depth_manifest
+
+    k = read_kitti_odometry(odometry_root, seq_id, raw_root, imu_rate_hz, clock_offset_s=clock_offset_s)
     frame_files, depth_files = k.frame_files, k.depth_files
     seq = Sequence(
         name=name or f"kitti_{k.sid}",
@@ -89,11 +95,14 @@ def load_kitti(
         K=k.K,
         image_size=k.image_size,
         rgb_loader=lambda i: imread_rgb(frame_files[i]),
-        depth_loader=None if depth_files is None else (lambda i: read_depth_file(depth_files[i])),
+        depth_loader=None if depth_files is None else (lambda i: read_depth_file(depth_files[i], k.image_size)),
         cache_images=cache_images,
     )
     seq.imu_report = k.imu_report
     seq.time_origin_ns = k.time_origin_ns
     seq.frame_files = frame_files
     seq.raw_frames = np.arange(k.start, k.start + len(frame_files))
+    seq.segments = k.segments
+    seq.dropped = list(k.imu_report.dropped)
+    seq.depth_provenance = read_depth_manifest(k.seq_dir / "depth_2") if depth_files is not None else None
     return seq

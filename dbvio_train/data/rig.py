@@ -36,16 +36,39 @@ def depth_input_median(sequences: TypingSequence[Any], height: int, width: int, 
     vals = []
     for k in np.linspace(0, len(picks) - 1, min(n_frames, len(picks))).round().astype(int):
         s, i = picks[k]
-        d = preprocess_depth(s.load_depth(i), height, width, norm)
+        remap = training_remap(s, height, width)
+        d = s.load_depth(i)
+        d = preprocess_depth(d if remap is None else remap.depth(d), height, width, norm)
         vals.append(d[d > 0])
     v = np.concatenate(vals)
     return float(np.median(v)) if v.size else None
 
 
 def sequence_camera(seq: Any) -> CameraModel:
-    """The sequence's camera (``seq.camera`` when it has one, else its pinhole ``K`` and size)."""
+    """The camera the network sees for this sequence: ``seq.virtual_camera`` (an undistorted view the
+    frames are remapped into), else ``seq.camera``, else its pinhole ``K`` and size."""
+    cam = getattr(seq, "virtual_camera", None)
+    if isinstance(cam, CameraModel):
+        return cam
     cam = getattr(seq, "camera", None)
     return cam if isinstance(cam, CameraModel) else CameraModel.pinhole(seq.K, seq.image_size, source=seq.name)
+
+
+def training_remap(seq: Any, height: int, width: int) -> Any:
+    """The runtime's :class:`~dbvio_runtime.camera.CameraRemap` from ``seq.camera`` into its virtual camera
+    at the input size, or None when the sequence has no virtual camera (frames only resized).
+
+    Why: ``dbvio-run`` builds ``CameraRemap(cam0, manifest.camera)`` with the manifest's camera, which is
+    this virtual camera at the input size (:func:`rig_meta`); the same constructor here gives the same map,
+    so training frames are the deployed ones pixel for pixel.
+    """
+    virt = getattr(seq, "virtual_camera", None)
+    cam = getattr(seq, "camera", None)
+    if not isinstance(virt, CameraModel) or not isinstance(cam, CameraModel):
+        return None
+    from dbvio_runtime.camera import CameraRemap
+
+    return CameraRemap(cam, virt.scaled(height, width))
 
 
 def rig_meta(sequences: TypingSequence[Any], height: int, width: int,

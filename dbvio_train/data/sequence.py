@@ -21,6 +21,9 @@ from dbvio_runtime.errors import InputError
 from dbvio_runtime.geometry import se3_relative, se3_to_rotvec_trans
 from dbvio_runtime.imu import AttitudeIntegrator, initial_camera_attitude, resample_imu, validate_imu
 
+#: IMU kept around a segment cut out of a sequence (s): AGE's gravity alignment reads its first samples
+IMU_SEGMENT_MARGIN_S = 1.0
+
 RgbLoader = Callable[[int], NDArray[np.uint8]]
 DepthLoader = Callable[[int], NDArray[np.float32]]
 
@@ -73,6 +76,10 @@ class Sequence:
         self._rgb_cache: dict[int, NDArray[np.uint8]] = {}
         self._depth_cache: dict[int, NDArray[np.float32]] = {}
         self._phi_cache: dict[int, NDArray[np.float64]] = {}
+        #: frame ranges ``[(a, b), ...]`` free of gaps (IMU, ground truth) and broken records; None: all
+        self.segments: list[tuple[int, int]] | None = None
+        #: what the loader cut out (one line each), reported by :func:`split_segments`
+        self.dropped: list[str] = []
 
     # ----------------------------------------------------------------- basics
     def __len__(self) -> int:
@@ -121,6 +128,30 @@ class Sequence:
             self._depth_cache[i] = d
         return d
 
+    def subsequence(self, a: int, b: int, name: str | None = None) -> "Sequence":
+        """Frames ``a <= i < b`` as a sequence of their own (IMU cut to them plus a margin).
+
+        Why: a gap must end one training sequence and start another; AGE then restarts from the
+        gravity alignment of the segment's own first samples, as ``dbvio-run`` does after a reset.
+        """
+        if not 0 <= a < b <= len(self) or b - a < 2:
+            raise InputError(f"{self.name}: segment [{a}, {b}) must hold >= 2 of the {len(self)} frames")
+        t0, t1 = self.times_s[a], self.times_s[b - 1]
+        t = self.imu[:, 0]
+        lo = max(int(np.searchsorted(t, t0 - IMU_SEGMENT_MARGIN_S, side="left")) - 1, 0)
+        hi = min(int(np.searchsorted(t, t1 + IMU_SEGMENT_MARGIN_S, side="right")) + 1, t.shape[0])
+        sub = Sequence(name or f"{self.name}#{a}-{b}", self.times_s[a:b], self.T_world_cam[a:b], self.imu[lo:hi],
+                       self.T_bc, self.K, self.image_size, lambda i: self.load_rgb(a + i),
+                       None if self._depth_loader is None else (lambda i: self.load_depth(a + i)), False)
+        for attr in ("camera", "virtual_camera", "depth_provenance", "time_origin_ns", "T_right_left"):
+            if hasattr(self, attr):
+                setattr(sub, attr, getattr(self, attr))
+        for attr in ("frame_files", "raw_frames"):
+            if hasattr(self, attr):
+                setattr(sub, attr, getattr(self, attr)[a:b])
+        sub.parent, sub.parent_range = self.name, (a, b)
+        return sub
+
     # -------------------------------------------------------- derived targets
     @property
     def initial_attitude(self) -> NDArray[np.float64]:
@@ -168,3 +199,26 @@ class Sequence:
     def relative_pose_labels(self) -> NDArray[np.float64]:
         """``(N-1, 6)`` labels ``[rotvec(3), trans(3)]`` of :meth:`relative_poses`."""
         return se3_to_rotvec_trans(self.relative_poses())
+
+
+def split_segments(seq: Sequence, min_frames: int = 2) -> list[Sequence]:
+    """The sequence's valid segments (``seq.segments``) as sequences; segments shorter than
+    ``min_frames`` are dropped.  What is cut out is reported (``warnings.warn``, once per sequence).
+
+    Why: a gap in the IMU or the ground truth, or a truncated record, must not reject a whole
+    drive, and no training window may span it; cutting sequences there gives both.
+    """
+    import warnings
+
+    segs = seq.segments
+    if segs is None or segs == [(0, len(seq))]:
+        return [seq] if len(seq) >= min_frames else []
+    keep = [(a, b) for a, b in segs if b - a >= min_frames]
+    short = [(a, b) for a, b in segs if b - a < min_frames]
+    n_kept = sum(b - a for a, b in keep)
+    warnings.warn(f"{seq.name}: {len(keep)} valid segment(s) {keep} keep {n_kept} of {len(seq)} frames"
+                  + (f"; segments shorter than {min_frames} frames dropped: {short}" if short else "")
+                  + (f"; {'; '.join(seq.dropped)}" if seq.dropped else ""), stacklevel=2)
+    if len(keep) == 1 and keep[0] == (0, len(seq)):
+        return [seq]
+    return [seq.subsequence(a, b) for a, b in keep]

@@ -112,10 +112,17 @@ class VioWindowDataset(Dataset):
                              "(ModelConfig.depth_normalisation), so training normalises depth as its export will")
         if self.use_depth:
             depth = np.empty((n, 1, self.height, self.width), dtype=np.float32)
+        from .rig import training_remap
+
+        remap = training_remap(seq, self.height, self.width)  # the runtime's map into the virtual camera
         for i in range(n):
-            rgb[i] = _u8_from_preprocessed(preprocess_rgb(seq.load_rgb(i), self.height, self.width))
+            frame = seq.load_rgb(i)
+            rgb[i] = _u8_from_preprocessed(preprocess_rgb(frame if remap is None else remap.frame(frame),
+                                                          self.height, self.width))
             if depth is not None:
-                depth[i] = preprocess_depth(seq.load_depth(i), self.height, self.width, self.depth_norm)
+                d = seq.load_depth(i)
+                depth[i] = preprocess_depth(d if remap is None else remap.depth(d), self.height, self.width,
+                                            self.depth_norm)
         wins = seq.imu_windows(self.k)
         return _SeqArrays(
             rgb_u8=rgb,
