@@ -120,3 +120,32 @@ def test_auto_amp_is_bf16_only_where_the_cpu_has_it(monkeypatch, flags, expected
     assert resolve_amp("bf16", "cpu") is True and resolve_amp("fp32", "cpu") is False
     with pytest.raises(ConfigError):
         resolve_amp("fp16", "cpu")
+
+
+def test_config_paths_resolve_relative_to_the_config_file(tmp_path, monkeypatch):
+    from dbvio_train.train.config import load_config
+
+    exp = tmp_path / "exp"
+    exp.mkdir()
+    (exp / "kitti.toml").write_text('[data]\nkind = "kitti"\nroot = "data/kitti"\nraw_root = "../raw"\n'
+                                    'cache_dir = "/abs/cache"\ntrain_sequences = ["00"]\n'
+                                    'kitti_clock_offset_s = 0.25\n[[stages]]\nname = "a"\n')
+    monkeypatch.chdir(tmp_path)  # launched from elsewhere: the same data
+    cfg = load_config("exp/kitti.toml")
+    assert cfg.data.root == str((exp / "data" / "kitti").resolve())
+    assert cfg.data.raw_root == str((exp / "../raw").resolve())
+    assert cfg.data.cache_dir == "/abs/cache" and cfg.data.kitti_clock_offset_s == 0.25
+
+
+def test_precision_on_cuda_is_bf16_where_supported_else_fp16(monkeypatch):
+    import torch
+
+    from dbvio_train.train.config import resolve_precision
+
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, **k: True)
+    assert resolve_precision("auto", "cuda") == "bf16"
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, **k: False)
+    assert resolve_precision("auto", "cuda") == "fp16" and resolve_precision("fp16", "cuda") == "fp16"
+    assert resolve_precision("fp32", "cuda") == "fp32"
+    with pytest.raises(ConfigError, match="needs CUDA"):
+        resolve_precision("fp16", "cpu")

@@ -25,7 +25,9 @@ MODEL_PRESETS = ("paper", "small")
 DEVICES = ("cpu", "cuda")
 #: mixed precision: ``auto`` = bf16 autocast only where the device computes bf16 natively
 #: (CPU: ``amx_bf16``/``avx512_bf16``; CUDA: ``torch.cuda.is_bf16_supported()``), else fp32
-AMP_MODES = ("auto", "bf16", "fp32")
+AMP_MODES = ("auto", "bf16", "fp16", "fp32")
+#: validation metrics the best checkpoint can be kept by (lower is better)
+BEST_METRICS = ("t_rel", "r_rel", "ate")
 
 
 class ConfigError(DataFormatError):
@@ -38,12 +40,22 @@ class DataConfig:
     holding the EuRoC sequence folders); synthetic data is generated from the ``synthetic_*`` fields."""
 
     kind: str = "synthetic"
-    root: str | None = None
+    root: str | None = None  # relative paths are relative to the config file (load_config)
     raw_root: str | None = None  # KITTI raw drives (OXTS IMU); None = the loader's default
     train_sequences: tuple[str, ...] = ()
     test_sequences: tuple[str, ...] = ()
+    #: held-out sequences validated during training (default: test_sequences; see TrainConfig.val_every_epochs)
+    val_sequences: tuple[str, ...] | None = None
     stride: int = 1
     augment: bool = False
+    #: KITTI camera-IMU tie when <drive>_sync/image_02/timestamps.txt is absent: raw time of the first
+    #: odometry frame minus the drive's first OXTS stamp (s).  Never guessed (dbvio_runtime.kitti_reader)
+    kitti_clock_offset_s: float | None = None
+    #: EuRoC: remap the distorted cam0 into a pinhole virtual camera (the runtime's CameraRemap)
+    undistort: bool = True
+    #: frame cache folder (decoded, resized uint8 frames / float16 depth, memory-mapped; shared by every
+    #: rank, resume and evaluation); None = no cache (frames decoded into RAM per process)
+    cache_dir: str | None = None
     # synthetic generation (kind = "synthetic"); sequence names are "<preset>_<seed>"
     synthetic_preset: str = "car"
     synthetic_seconds: float = 10.0
@@ -151,6 +163,12 @@ class TrainConfig:
     num_workers: int = 0
     checkpoint_every_steps: int = 0  # 0 = at the end of every epoch only
     log_every_steps: int = 1
+    #: validate on data.val_sequences (default: the test sequences) every N epochs of every stage (0 = off)
+    val_every_epochs: int = 0
+    #: the rule that keeps checkpoints/best.pt: the lowest value of this validation metric, averaged over
+    #: the validation sequences ("t_rel" = KITTI t_rel %, "r_rel" = deg/100 m, "ate" = ATE RMSE m);
+    #: ties keep the earlier checkpoint
+    best_metric: str = "t_rel"
 
     def validate(self, where: str = "config") -> None:
         self.data.validate(f"{where}.data")
@@ -174,6 +192,9 @@ class TrainConfig:
         if self.num_workers < 0 or self.checkpoint_every_steps < 0:
             raise ConfigError(f"{where}.num_workers / checkpoint_every_steps must be >= 0")
         _positive(self.log_every_steps, f"{where}.log_every_steps")
+        if self.val_every_epochs < 0:
+            raise ConfigError(f"{where}.val_every_epochs must be >= 0")
+        _choice(self.best_metric, BEST_METRICS, f"{where}.best_metric")
 
     def model_config(self, where: str = "config"):
         """Build the ``ModelConfig``: the preset, then the overrides (unknown fields / bad values -> ConfigError)."""
@@ -223,29 +244,54 @@ def load_config(path: str | Path) -> TrainConfig:
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"invalid TOML: {e}", path) from None
     try:
-        return TrainConfig.from_dict(raw, where=path.name)
+        cfg = TrainConfig.from_dict(raw, where=path.name)
     except ConfigError as e:
         if e.path is None:
             raise ConfigError(str(e), path) from None
         raise
+    return resolve_paths(cfg, path.parent)
 
 
-def resolve_amp(mode: str, device_type: str) -> bool:
-    """Whether ``mode`` means bf16 autocast on this machine's ``device_type`` ("cpu" | "cuda").
+def resolve_paths(cfg: TrainConfig, base: str | Path) -> TrainConfig:
+    """Relative data paths (root, raw_root, cache_dir) made absolute against ``base``, the config's folder.
 
-    ``auto`` asks the hardware: emulated bf16 on a CPU without it trains at ~0.67x fp32
-    (measured on an AVX-512 CPU without ``avx512_bf16``), so it is bf16 only where native.
+    Why: ``dbvio-train --config /srv/exp/kitti.toml`` launched from another folder (a job scheduler,
+    torchrun) must read the same data; the checkpoint then records absolute paths for dbvio-eval.
+    """
+    base = Path(base).resolve()
+    fix = {k: str((base / v).resolve()) for k in ("root", "raw_root", "cache_dir")
+           if isinstance(v := getattr(cfg.data, k), str) and not Path(v).expanduser().is_absolute()}
+    fix.update({k: str(Path(v).expanduser()) for k in ("root", "raw_root", "cache_dir")
+                if isinstance(v := getattr(cfg.data, k), str) and v.startswith("~")})
+    return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, **fix)) if fix else cfg
+
+
+def resolve_precision(mode: str, device_type: str) -> str:
+    """The autocast precision ``mode`` means on this machine's ``device_type`` ("cpu" | "cuda"):
+    ``"bf16"``, ``"fp16"`` (CUDA only, with a ``GradScaler``) or ``"fp32"``.
+
+    ``auto`` asks the hardware.  CPU: emulated bf16 on a CPU without it trains at ~0.67x fp32
+    (measured on an AVX-512 CPU without ``avx512_bf16``), so it is bf16 only where native, else
+    fp32.  CUDA: bf16 where the GPU computes it (``torch.cuda.is_bf16_supported()``: Ampere and
+    later), else fp16 with loss scaling (its 5-bit exponent underflows small gradients otherwise).
     """
     _choice(mode, AMP_MODES, "amp")
+    if mode == "fp16" and device_type != "cuda":
+        raise ConfigError("amp = 'fp16' needs CUDA (CPU autocast is bf16 or nothing)")
     if mode != "auto":
-        return mode == "bf16"
+        return mode
     if device_type == "cuda":
         import torch
 
-        return bool(torch.cuda.is_bf16_supported())
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
     from dbvio_runtime.cpu import has_native_bf16
 
-    return has_native_bf16()
+    return "bf16" if has_native_bf16() else "fp32"
+
+
+def resolve_amp(mode: str, device_type: str) -> bool:
+    """Whether ``mode`` means bf16 autocast on ``device_type`` (:func:`resolve_precision` == "bf16")."""
+    return resolve_precision(mode, device_type) == "bf16"
 
 
 # --- helpers -------------------------------------------------------------------------------
