@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Any, Callable
 
@@ -151,6 +152,13 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
     depth_source = stereo = None
     if manifest.depth_required:
         mode, onnx_path, preset = _choose_depth(depth, seq, rig, seq_dir)
+        from .depth_provenance import depth_source_mismatch, source_in_use
+
+        # a DGF model learned its training depth's error profile: say so when another source feeds it
+        mismatch = depth_source_mismatch(manifest.meta.get("depth_source"),
+                                         source_in_use(mode, getattr(seq, "depth_files", None), onnx_path, preset))
+        if mismatch:
+            warnings.warn(f"dbvio-run: {mismatch}", stacklevel=2)
         if mode == "onnx":
             from .depth import OnnxDepthSource, get_preset
 

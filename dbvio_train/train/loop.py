@@ -303,6 +303,10 @@ def train(
             "metrics": {},
         }
         meta.update(_rig_meta(sequences, mcfg))
+        if mcfg.use_dgf:  # which depth source the DGF inputs came from (dbvio-depth's manifest); export copies it
+            from dbvio_runtime.depth_provenance import common_source
+
+            meta["depth_source"] = common_source([getattr(s, "depth_provenance", None) for s in sequences])
 
         position = (0, 0, 0)
         step = 0
