@@ -129,7 +129,9 @@ def soak(model_dir: str | Path, steps: int, threads: int | None = 2, sample_ever
     rss_loaded = rss_mb()
     m = odo.manifest
     if stream == "realistic":
-        src = RealisticStream(m.input_height, m.input_width, seed=seed)
+        # at the model's training rate when it records one (a faster camera would be refused: FrameRateError)
+        fps = 1.0 / m.frame_interval_s if m.frame_interval_s else 20.0
+        src = RealisticStream(m.input_height, m.input_width, seed=seed, fps=fps, imu_hz=fps * 10)
     elif stream == "uniform":
         src = SyntheticStream(m.input_height, m.input_width, imu_per_frame=max(1, m.imu_samples - 1))
     else:
