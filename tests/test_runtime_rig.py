@@ -496,3 +496,25 @@ def test_odometer_refuses_a_camera_faster_than_the_training_rate(model_dir, trai
     assert loose.step(train_seq.load_rgb(1), half, timestamp=0.05, depth=train_seq.load_depth(1)).index == 1
     with pytest.raises(InputError, match="min_interval_fraction"):
         OdometerOptions(min_interval_fraction=1.5)
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_dbvio_run_kitti_stereo_from_image_3(model_dir, tmp_path, kitti00):
+    """KITTI's image_3 with P3 is the stereo partner: without depth_2 the default depth is stereo."""
+    import shutil
+
+    from dbvio_runtime.kitti_reader import KittiSequence
+    from test_data_kitti import P2, write_fixture
+
+    write_fixture(tmp_path, *kitti00)
+    seq_dir = tmp_path / "dataset" / "sequences" / "00"
+    shutil.copytree(seq_dir / "image_2", seq_dir / "image_3")
+    P3 = P2.copy()
+    P3[0, 3] = -P2[0, 0] * 0.54 + P2[0, 3]  # 0.54 m to the right of camera 2
+    lines = (seq_dir / "calib.txt").read_text().splitlines()
+    lines = [ln if not ln.startswith("P3:") else "P3: " + " ".join(f"{v:.12e}" for v in P3.ravel()) for ln in lines]
+    (seq_dir / "calib.txt").write_text("\n".join(lines) + "\n")
+    k = KittiSequence(seq_dir, tmp_path / "raw")
+    assert k.rig.T_right_left[0, 3] == pytest.approx(-0.54, abs=1e-6) and k.depth_files is None
+    odo = run_sequence(model_dir, seq_dir, threads=1, quiet=True, kitti_raw=tmp_path / "raw")
+    assert len(odo.trajectory[0]) == len(k)
