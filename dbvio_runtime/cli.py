@@ -329,6 +329,7 @@ def main(argv: list[str] | None = None) -> int:
             from .bag_reader import BagSequence
 
             bag = BagSequence(args.bag, args.image_topic, args.imu_topic, args.right_image_topic, args.depth_topic)
+            closers.append(bag.close)  # its readers stay open while frames stream
         odo = run_sequence(args.model_dir, args.sequence_dir, args.threads, args.quiet, args.depth_model,
                            args.depth_preset, args.gravity_window_s, depth=args.depth, camchain=args.camchain,
                            focal_px=args.focal_px, remap=not args.no_remap, match_rate=not args.keep_rate,
