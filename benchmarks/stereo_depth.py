@@ -8,7 +8,7 @@ Renders a left/right pair of the synthetic world (a street drive and a KITTI-00 
 SGBM, depth back in the left camera's pixels) and reports, over rendered depths in 1-20 m,
 the median and p90 of ``|d_stereo - d| / d``, the valid fraction (pixels with a depth), and
 the median / p90 latency of one call (OpenCV threads set by ``--threads``: the runtime's step
-runs beside it).  Needs the training package (the renderer); the source itself is torch-free.
+runs beside it).  ``HxW@s`` matches at ``s`` times the resolution (``rectified_scale``).  Needs the training package (the renderer); the source itself is torch-free.
 """
 
 from __future__ import annotations
@@ -22,7 +22,8 @@ from typing import Any
 import numpy as np
 
 
-def measure(height: int, width: int, baseline_m: float, frames: int, repeats: int) -> dict[str, Any]:
+def measure(height: int, width: int, baseline_m: float, frames: int, repeats: int,
+            rectified_scale: float = 1.0) -> dict[str, Any]:
     from dbvio_runtime.stereo import StereoDepthSource
     from dbvio_train.data.synthetic import make_sequence
 
@@ -30,7 +31,7 @@ def measure(height: int, width: int, baseline_m: float, frames: int, repeats: in
             for p, s in (("car", 3), ("kitti_replay", 5))]
     cam = seqs[0].camera
     t0 = time.perf_counter()
-    src = StereoDepthSource(cam, cam, seqs[0].T_right_left, min_depth_m=1.0)
+    src = StereoDepthSource(cam, cam, seqs[0].T_right_left, min_depth_m=1.0, rectified_scale=rectified_scale)
     build_ms = (time.perf_counter() - t0) * 1e3
     errs, valid, total = [], 0, 0
     pairs = []
@@ -52,7 +53,7 @@ def measure(height: int, width: int, baseline_m: float, frames: int, repeats: in
         src(left, right)
         times.append(time.perf_counter() - t)
     t_ms = np.asarray(times) * 1e3
-    return {"size_hw": [height, width], "baseline_m": baseline_m, "num_disparities": src.num_disparities,
+    return {"size_hw": [height, width], "rectified_scale": rectified_scale, "baseline_m": baseline_m, "num_disparities": src.num_disparities,
             "frames": len(pairs), "median_rel_err": round(float(np.median(e)), 5),
             "p90_rel_err": round(float(np.percentile(e, 90)), 5), "frac_rel_err_over_10pct": round(float((e > 0.1).mean()), 4),
             "valid_fraction": round(valid / total, 4), "median_ms": round(float(np.median(t_ms)), 3),
@@ -63,7 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     import cv2
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--sizes", default="64x128,128x256,256x512", help="HxW list (small, mid, paper)")
+    ap.add_argument("--sizes", default="64x128,128x256,256x512,256x512@0.5",
+                    help="HxW[@rectified_scale] list (small, mid, paper, paper matched at half resolution)")
     ap.add_argument("--baseline-m", type=float, default=0.54)
     ap.add_argument("--frames", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=20)
@@ -72,12 +74,13 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     cv2.setNumThreads(args.threads)
     rows = []
-    print(f"{'size':>9} {'ndisp':>5} {'median |dd|/d':>13} {'p90':>7} {'valid':>6} {'median ms':>9} {'p90 ms':>7}")
+    print(f"{'size':>13} {'ndisp':>5} {'median |dd|/d':>13} {'p90':>7} {'valid':>6} {'median ms':>9} {'p90 ms':>7}")
     for s in args.sizes.split(","):
-        h, w = (int(x) for x in s.lower().split("x"))
-        r = measure(h, w, args.baseline_m, args.frames, args.repeats)
+        hw, _, sc = s.partition("@")
+        h, w = (int(x) for x in hw.lower().split("x"))
+        r = measure(h, w, args.baseline_m, args.frames, args.repeats, float(sc) if sc else 1.0)
         rows.append(r)
-        print(f"{s:>9} {r['num_disparities']:>5} {100 * r['median_rel_err']:>12.2f}% {100 * r['p90_rel_err']:>6.1f}% "
+        print(f"{s:>13} {r['num_disparities']:>5} {100 * r['median_rel_err']:>12.2f}% {100 * r['p90_rel_err']:>6.1f}% "
               f"{r['valid_fraction']:>6.3f} {r['median_ms']:>9.2f} {r['p90_ms']:>7.2f}")
     if args.json:
         import os

@@ -72,7 +72,11 @@ class StereoDepthSource:
     """Metric depth in the left camera's pixels from a calibrated stereo pair (see the module docstring)."""
 
     def __init__(self, left: CameraModel, right: CameraModel, T_right_left: NDArray, min_depth_m: float = 1.0,
-                 max_depth_m: float | None = None, params: SgbmParams = SgbmParams()):
+                 max_depth_m: float | None = None, params: SgbmParams = SgbmParams(), rectified_scale: float = 1.0):
+        """``rectified_scale`` (0, 1]: match at this fraction of the left camera's resolution (the
+        rectification maps sample it directly; SGBM's cost falls with its square, its error grows:
+        measured in ``benchmarks/stereo_depth.py``); the depth still comes back in the left camera's
+        original pixels."""
         import cv2
 
         T = check_rigid(T_right_left, None, "T_right_left")
@@ -92,6 +96,17 @@ class StereoDepthSource:
             D2 = right.D if right.distortion == "radtan" else np.zeros(4)
             R1, R2, P1, P2, _Q, _r1, _r2 = cv2.stereoRectify(left.K, D1, right.K, D2, size, R, t,
                                                              flags=cv2.CALIB_ZERO_DISPARITY, alpha=0.0)
+        if isinstance(rectified_scale, bool) or not isinstance(rectified_scale, (int, float)) \
+                or not 0 < rectified_scale <= 1:
+            raise InputError(f"rectified_scale must be in (0, 1], got {rectified_scale!r}")
+        if rectified_scale != 1:  # the rectified cameras at a lower resolution (OpenCV pixel centres)
+            sc = float(rectified_scale)
+            size = (max(int(round(left.width * sc)), 16), max(int(round(left.height * sc)), 8))
+            P1, P2 = P1.copy(), P2.copy()
+            for P in (P1, P2):
+                P[0, 0], P[1, 1], P[0, 3], P[1, 3] = P[0, 0] * sc, P[1, 1] * sc, P[0, 3] * sc, P[1, 3] * sc
+                P[0, 2], P[1, 2] = (P[0, 2] + 0.5) * sc - 0.5, (P[1, 2] + 0.5) * sc - 0.5
+        self.rectified_size = size
         if abs(P2[1, 3]) > abs(P2[0, 3]):
             raise CameraMismatchError("stereo: the rig is vertical (cameras one above the other); SGBM needs a "
                                       "horizontal baseline")
@@ -108,13 +123,13 @@ class StereoDepthSource:
         nd = p.num_disparities or int(16 * np.ceil(fb / self.min_depth_m / 16.0))
         if nd % 16 or nd < 16:
             raise InputError(f"num_disparities must be a positive multiple of 16, got {nd}")
-        nd = min(nd, 16 * max((left.width // 2) // 16, 1))
+        nd = min(nd, 16 * max((size[0] // 2) // 16, 1))
         self.num_disparities = nd
         #: disparities below this (px) are not trusted: 1 px, or f*B/max_depth_m
         self.min_disparity_px = max(1.0, fb / max_depth_m) if max_depth_m else 1.0
-        bs = p.block_size or (3 if left.width < 200 else 5)
+        bs = p.block_size or (3 if size[0] < 200 else 5)
         speckle = p.speckle_window_size if p.speckle_window_size is not None else max(
-            int(left.width * left.height * 5e-4), 10)
+            int(size[0] * size[1] * 5e-4), 10)
         modes = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "sgbm_3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
                  "hh": cv2.STEREO_SGBM_MODE_HH}
         if p.mode not in modes:

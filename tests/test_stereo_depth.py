@@ -133,3 +133,17 @@ def test_synthetic_stereo_depth_sequences_and_the_demo_plan(tmp_path):
     np.testing.assert_array_equal(train[0].load_depth(1), StereoDepthSource(
         train[0].camera, train[0].camera, train[0].T_right_left, min_depth_m=1.0)(train[0].load_rgb(1),
                                                                                    train[0].load_right_rgb(1)))
+
+
+def test_rectified_scale_matches_at_a_lower_resolution(stereo_seqs):
+    """Matching a 128x256 pair at half resolution: depth still in the left camera's full pixels, within
+    the target, with a quarter of SGBM's work."""
+    cam = stereo_seqs[0].camera
+    src = StereoDepthSource(cam, cam, stereo_seqs[0].T_right_left, min_depth_m=1.0, rectified_scale=0.5)
+    assert src.rectified_size == (128, 64) and src.focal_px == pytest.approx(cam.fx / 2)
+    pairs = [(s.load_rgb(i), s.load_right_rgb(i), s.load_depth(i)) for s in stereo_seqs for i in range(0, len(s), 5)]
+    assert src(*pairs[0][:2]).shape == (128, 256)
+    med, valid = stereo_accuracy(src, pairs)
+    assert med <= 2 * TARGET_MEDIAN_REL and valid >= 0.7, (med, valid)  # half the resolution: ~1.7x the error
+    with pytest.raises(InputError, match="rectified_scale"):
+        StereoDepthSource(cam, cam, stereo_seqs[0].T_right_left, rectified_scale=1.5)
