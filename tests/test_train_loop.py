@@ -125,7 +125,8 @@ def test_bf16_autocast_trains(sequences, tmp_path):
     assert len(res.history) == 2 and all(np.isfinite(r["loss"]) for r in res.history)
     # the run's metadata says what precision each stage really trained in
     meta = load_checkpoint_dict(res.checkpoint_path)["meta"]
-    assert meta["precision"] == {raw["stages"][0]["name"]: {"amp": "bf16", "bf16": True}}
+    assert meta["precision"] == {raw["stages"][0]["name"]: {"amp": "bf16", "bf16": True, "dtype": "bf16",
+                                                            "grad_scaler": False}}
 
 
 def test_predict_sequence_carries_state_and_is_window_independent(straight, sequences):

@@ -131,6 +131,7 @@ def load_euroc(seq_dir: str | Path, name: str | None = None, cache_images: bool 
     frame_files = [cam_files[i] for i in idx]
 
     depth_loader = None
+    depth_files = None
     dep = mav / "depth0"
     if dep.is_dir():
         d_ts, d_files = _read_image_list(require_file(dep / "data.csv"))
@@ -159,6 +160,7 @@ def load_euroc(seq_dir: str | Path, name: str | None = None, cache_images: bool 
     if undistort and camera.distortion != "none":
         # the network's camera: cam0's K without distortion; frames reach it through the runtime's remap
         seq.virtual_camera = CameraModel.pinhole(K, (h, w), source=f"{cam / 'sensor.yaml'} (undistorted)")
+    seq.depth_files = depth_files
     seq.segments = segments
     seq.dropped = dropped
     seq.depth_provenance = read_depth_manifest(dep) if depth_loader is not None else None

@@ -102,6 +102,7 @@ def load_kitti(
     seq.time_origin_ns = k.time_origin_ns
     seq.frame_files = frame_files
     seq.raw_frames = np.arange(k.start, k.start + len(frame_files))
+    seq.depth_files = depth_files
     seq.segments = k.segments
     seq.dropped = list(k.imu_report.dropped)
     seq.depth_provenance = read_depth_manifest(k.seq_dir / "depth_2") if depth_files is not None else None

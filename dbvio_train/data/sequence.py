@@ -146,8 +146,8 @@ class Sequence:
         for attr in ("camera", "virtual_camera", "depth_provenance", "time_origin_ns", "T_right_left"):
             if hasattr(self, attr):
                 setattr(sub, attr, getattr(self, attr))
-        for attr in ("frame_files", "raw_frames"):
-            if hasattr(self, attr):
+        for attr in ("frame_files", "raw_frames", "depth_files"):
+            if getattr(self, attr, None) is not None:
                 setattr(sub, attr, getattr(self, attr)[a:b])
         sub.parent, sub.parent_range = self.name, (a, b)
         return sub

@@ -14,12 +14,26 @@ Each item is a dict of float32 tensors (L = ``seq_len`` frames, L-1 pairs):
 * ``phi``      ``(L-1, k+1, 3)`` AGE camera attitude logs
 * ``rel_pose`` ``(L-1, 6)``      ``[rotvec, trans]`` of ``inv(T_{t-1}) T_t``
 * ``T_start_cam`` ``(L, 4, 4)``  poses relative to the window's first frame (accumulation losses)
+
+Frame cache (``cache_dir``, config ``data.cache_dir``): each sequence's decoded, remapped and
+resized frames are written once as a uint8 ``(N, 3, H, W)`` ``.npy`` and its normalised depth as a
+float16 ``(N, 1, H, W)`` ``.npy``, keyed by the source files (path, size, mtime), the input size,
+the camera remap and the depth normalisation (:func:`frame_cache_key`); later datasets -- every
+DDP rank, a resume, ``dbvio-eval`` -- memory-map them read-only, so the OS page cache holds one
+copy for all processes instead of one decoded dataset per rank in RAM.  A lock file makes one
+process build an entry while the others wait.  Cached depth is float16 (relative error <= 5e-4
+on values in (0, 1]).
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
+import time
 from dataclasses import dataclass
-from typing import Sequence as TypingSequence
+from pathlib import Path
+from typing import Any, Sequence as TypingSequence
 
 import numpy as np
 import torch
@@ -45,11 +59,115 @@ class Augmentation:
 @dataclass
 class _SeqArrays:
     rgb_u8: NDArray[np.uint8]  # (N, 3, H, W): preprocess_rgb's resized frames, exactly recoverable
-    depth: NDArray[np.float32] | None  # (N, 1, H, W) normalised inverse depth
+    depth: NDArray[np.floating] | None  # (N, 1, H, W) normalised inverse depth (float16 when memory-mapped)
     imu: NDArray[np.float32]  # (N-1, k+1, 6)
     phi: NDArray[np.float32]  # (N-1, k+1, 3)
     rel_pose: NDArray[np.float32]  # (N-1, 6)
     T_world_cam: NDArray[np.float64]  # (N, 4, 4)
+
+
+#: bump when the cached arrays' meaning changes (preprocessing, layout)
+CACHE_VERSION = 1
+#: a cache lock not touched for this long (s) belongs to a dead process and is taken over
+CACHE_LOCK_STALE_S = 300.0
+
+
+def _stat(p: Any) -> list:
+    st = Path(p).stat()
+    return [str(Path(p).resolve()), int(st.st_size), int(st.st_mtime_ns)]
+
+
+def frame_cache_key(seq: Sequence, height: int, width: int, depth_norm: DepthNormalisation | None,
+                    remap: Any) -> str | None:
+    """The cache key of a sequence's prepared frames, or None when it has no source files to key on."""
+    files = getattr(seq, "frame_files", None)
+    if not files:
+        return None
+    dfiles = getattr(seq, "depth_files", None) if depth_norm is not None else None
+    if depth_norm is not None and not dfiles:
+        return None
+    doc = {"v": CACHE_VERSION, "frames": [_stat(p) for p in files],
+           "depth": [_stat(p) for p in dfiles] if dfiles else None, "size": [int(height), int(width)],
+           "rgb": "preprocess_rgb(INTER_AREA) as uint8",
+           "remap": None if remap is None else [remap.source.to_dict(), remap.output.to_dict()],
+           "depth_norm": None if depth_norm is None else [depth_norm.min_depth_m, depth_norm.max_depth_m]}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:32]
+
+
+class FrameCache:
+    """Memory-mapped prepared frames on disk (see the module docstring)."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.hits = self.builds = 0
+
+    def paths(self, key: str) -> tuple[Path, Path, Path, Path]:
+        return (self.root / f"{key}.rgb.npy", self.root / f"{key}.depth.npy", self.root / f"{key}.json",
+                self.root / f"{key}.lock")
+
+    def load(self, key: str) -> tuple[NDArray[np.uint8], NDArray[np.float16] | None] | None:
+        rgb_p, dep_p, meta_p, _ = self.paths(key)
+        if not meta_p.is_file():
+            return None
+        meta = json.loads(meta_p.read_text())
+        rgb = np.load(rgb_p, mmap_mode="r")
+        depth = np.load(dep_p, mmap_mode="r") if meta.get("depth") else None
+        self.hits += 1
+        return rgb, depth
+
+    def get_or_build(self, key: str, n: int, height: int, width: int, with_depth: bool,
+                     fill: Any, name: str = "") -> tuple[NDArray[np.uint8], NDArray[np.float16] | None]:
+        """The entry ``key``; built with ``fill(i) -> (rgb_u8 (3,H,W), depth (1,H,W) | None)`` if absent."""
+        rgb_p, dep_p, meta_p, lock_p = self.paths(key)
+        while True:
+            got = self.load(key)
+            if got is not None:
+                return got
+            try:
+                fd = os.open(lock_p, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            except FileExistsError:  # another process builds it: wait, or take over a dead one's lock
+                try:
+                    if time.time() - lock_p.stat().st_mtime > CACHE_LOCK_STALE_S:
+                        lock_p.unlink(missing_ok=True)
+                except FileNotFoundError:
+                    pass
+                time.sleep(0.2)
+                continue
+            os.close(fd)
+            try:
+                return self._build(key, n, height, width, with_depth, fill, name)
+            finally:
+                lock_p.unlink(missing_ok=True)
+
+    def _build(self, key, n, height, width, with_depth, fill, name):
+        from numpy.lib.format import open_memmap
+
+        rgb_p, dep_p, meta_p, lock_p = self.paths(key)
+        tag = f".tmp-{os.getpid()}"
+        rgb_t, dep_t = rgb_p.with_name(rgb_p.name + tag), dep_p.with_name(dep_p.name + tag)
+        rgb = open_memmap(rgb_t, mode="w+", dtype=np.uint8, shape=(n, 3, height, width))
+        dep = open_memmap(dep_t, mode="w+", dtype=np.float16, shape=(n, 1, height, width)) if with_depth else None
+        for i in range(n):
+            r, d = fill(i)
+            rgb[i] = r
+            if dep is not None:
+                dep[i] = d
+            if i % 64 == 0:
+                os.utime(lock_p)  # alive
+        rgb.flush()
+        del rgb
+        os.replace(rgb_t, rgb_p)
+        if dep is not None:
+            dep.flush()
+            del dep
+            os.replace(dep_t, dep_p)
+        tmp = meta_p.with_name(meta_p.name + tag)
+        tmp.write_text(json.dumps({"name": name, "frames": n, "size": [height, width], "depth": with_depth,
+                                   "version": CACHE_VERSION}))
+        os.replace(tmp, meta_p)  # last: the entry is complete
+        self.builds += 1
+        return self.load(key)
 
 
 def _u8_from_preprocessed(x: NDArray[np.float32]) -> NDArray[np.uint8]:
@@ -76,6 +194,7 @@ class VioWindowDataset(Dataset):
         augment: bool | Augmentation = False,
         depth_norm: DepthNormalisation | None = None,
         seed: int = 0,
+        cache_dir: str | Path | None = None,
     ):
         if seq_len < 2:
             raise InputError(f"seq_len must be >= 2 frames, got {seq_len}")
@@ -89,6 +208,7 @@ class VioWindowDataset(Dataset):
         self.depth_norm = depth_norm
         self.augmentation = Augmentation() if augment is True else (augment or None)
         self._rng = np.random.default_rng(seed)
+        self.cache = FrameCache(cache_dir) if cache_dir is not None else None
         self.sequences = list(sequences)
         self._arrays = [self._prepare(s) for s in self.sequences]
         self.index: list[tuple[int, int]] = []
@@ -110,19 +230,31 @@ class VioWindowDataset(Dataset):
         if self.use_depth and not isinstance(self.depth_norm, DepthNormalisation):
             raise InputError("use_depth=True needs depth_norm: the model's DepthNormalisation "
                              "(ModelConfig.depth_normalisation), so training normalises depth as its export will")
-        if self.use_depth:
-            depth = np.empty((n, 1, self.height, self.width), dtype=np.float32)
         from .rig import training_remap
 
         remap = training_remap(seq, self.height, self.width)  # the runtime's map into the virtual camera
-        for i in range(n):
+
+        def fill(i: int) -> tuple[NDArray[np.uint8], NDArray[np.float32] | None]:
             frame = seq.load_rgb(i)
-            rgb[i] = _u8_from_preprocessed(preprocess_rgb(frame if remap is None else remap.frame(frame),
-                                                          self.height, self.width))
-            if depth is not None:
-                d = seq.load_depth(i)
-                depth[i] = preprocess_depth(d if remap is None else remap.depth(d), self.height, self.width,
-                                            self.depth_norm)
+            r = _u8_from_preprocessed(preprocess_rgb(frame if remap is None else remap.frame(frame),
+                                                     self.height, self.width))
+            if not self.use_depth:
+                return r, None
+            d = seq.load_depth(i)
+            return r, preprocess_depth(d if remap is None else remap.depth(d), self.height, self.width,
+                                       self.depth_norm)
+
+        key = None if self.cache is None else frame_cache_key(
+            seq, self.height, self.width, self.depth_norm if self.use_depth else None, remap)
+        if key is not None:
+            rgb, depth = self.cache.get_or_build(key, n, self.height, self.width, self.use_depth, fill, seq.name)
+        else:
+            if self.use_depth:
+                depth = np.empty((n, 1, self.height, self.width), dtype=np.float32)
+            for i in range(n):
+                rgb[i], d = fill(i)
+                if depth is not None:
+                    depth[i] = d
         wins = seq.imu_windows(self.k)
         return _SeqArrays(
             rgb_u8=rgb,
@@ -150,7 +282,7 @@ class VioWindowDataset(Dataset):
         if self.augmentation is not None:
             rgb = self._augment(rgb)
         if a.depth is not None:
-            depth = a.depth[s : s + L]
+            depth = a.depth[s : s + L].astype(np.float32)
         else:
             depth = np.zeros((L, 1, self.height, self.width), dtype=np.float32)
         T = a.T_world_cam[s : s + L]

@@ -7,9 +7,14 @@ the work: in eval mode a window of any length gives the same poses as pair-by-pa
 
     dbvio-eval --checkpoint runs/small/checkpoints/final.pt --out runs/small/eval
     dbvio-eval --checkpoint CKPT --config configs/kitti.toml --out DIR [--sequences 05 07]
+    dbvio-eval --checkpoint CKPT --config configs/kitti.toml --out DIR --kitti-devkit-layout results/dbvio
 
 Writes per sequence ``<name>_est.kitti.txt``, ``<name>_est.tum.txt`` (and ``_gt``), a top-view
-plot, an error-vs-length plot; for all: ``metrics.json`` and ``results.md``.
+plot, an error-vs-length plot; for all: ``metrics.json`` and ``results.md``.  With
+``--kitti-devkit-layout DIR``: ``DIR/data/05.txt``, ... -- one ``3x4`` row-major pose per frame of
+the whole sequence, the layout the official KITTI odometry devkit (``evaluate_odometry``) reads
+as a result folder (a sequence split by a gap has no pose for its dropped frames: refused).
+``--device`` defaults to CUDA when torch sees a GPU.
 """
 
 from __future__ import annotations
@@ -29,8 +34,12 @@ from dbvio_runtime.geometry import accumulate_poses, se3_exp_rt, se3_relative, s
 
 
 @torch.no_grad()
-def predict_relative_poses(model, sequence, decoder: str | None = None, window: int = 32) -> NDArray[np.float64]:
-    """``(N-1, 6)`` predicted ``[rotvec rad, trans m]`` for every frame pair, state carried throughout."""
+def predict_relative_poses(model, sequence, decoder: str | None = None, window: int = 32,
+                           cache_dir: str | Path | None = None) -> NDArray[np.float64]:
+    """``(N-1, 6)`` predicted ``[rotvec rad, trans m]`` for every frame pair, state carried throughout.
+
+    ``cache_dir``: the training run's frame cache (``data.cache_dir``), reused instead of decoding again.
+    """
     from dbvio_train.data.windows import VioWindowDataset
 
     if window < 1:
@@ -39,7 +48,7 @@ def predict_relative_poses(model, sequence, decoder: str | None = None, window: 
     # one item per pair (seq_len 2, stride 1); windows are stitched from consecutive pairs
     pairs = VioWindowDataset([sequence], seq_len=2, stride=1, k=cfg.imu_samples - 1, height=cfg.height,
                              width=cfg.width, use_depth=cfg.use_dgf, augment=False,
-                             depth_norm=cfg.depth_normalisation)
+                             depth_norm=cfg.depth_normalisation, cache_dir=cache_dir)
     n_pairs = len(pairs)
     dev = next(model.parameters()).device
     was_training = model.training
@@ -61,9 +70,10 @@ def predict_relative_poses(model, sequence, decoder: str | None = None, window: 
     return np.concatenate(out, 0)
 
 
-def predict_sequence(model, sequence, decoder: str | None = None, window: int = 32) -> NDArray[np.float64]:
+def predict_sequence(model, sequence, decoder: str | None = None, window: int = 32,
+                     cache_dir: str | Path | None = None) -> NDArray[np.float64]:
     """``T_world_cam (N, 4, 4)`` estimated over the whole ``sequence`` from its GT first pose."""
-    rel = predict_relative_poses(model, sequence, decoder=decoder, window=window)
+    rel = predict_relative_poses(model, sequence, decoder=decoder, window=window, cache_dir=cache_dir)
     return accumulate_poses(se3_exp_rt(rel), sequence.T_world_cam[0])
 
 
@@ -111,7 +121,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sequences", nargs="*", default=None, help="override the config's test sequences")
     p.add_argument("--decoder", choices=("single", "dual"), default=None, help="default: the model's")
     p.add_argument("--window", type=int, default=32, help="frame pairs per forward call (state carried)")
-    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    p.add_argument("--device", choices=("cpu", "cuda"), default=None, help="default: cuda when available")
+    p.add_argument("--kitti-devkit-layout", type=Path, default=None, metavar="DIR",
+                   help="also write DIR/data/<XX>.txt per KITTI sequence, as the official odometry devkit reads")
     p.add_argument("--no-plots", action="store_true")
     return p
 
@@ -135,8 +147,11 @@ def _run(args: argparse.Namespace) -> int:
     from .config import TrainConfig, load_config
     from .sources import build_sequences
 
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise InputError("--device cuda, but torch sees no CUDA device")
     model, ckpt = load_checkpoint(args.checkpoint)
-    model.to(args.device)
+    model.to(device)
     cfg = load_config(args.config) if args.config else TrainConfig.from_dict(ckpt["train_config"])
     data = cfg.data
     if args.sequences:
@@ -144,14 +159,24 @@ def _run(args: argparse.Namespace) -> int:
     sequences = build_sequences(data, "test")
     if not sequences:
         raise InputError("no test sequences (config data.test_sequences / synthetic_num_test)")
+    if args.kitti_devkit_layout is not None:
+        if data.kind != "kitti":
+            raise InputError(f"--kitti-devkit-layout needs KITTI test data, the config's dataset is {data.kind!r}")
+        split = [s.name for s in sequences if getattr(s, "parent", None)]
+        if split:
+            raise InputError(f"--kitti-devkit-layout: {split} are segments of a sequence split at a gap; the devkit "
+                             "needs a pose for every frame of the whole sequence")
+        (args.kitti_devkit_layout / "data").mkdir(parents=True, exist_ok=True)
     args.out.mkdir(parents=True, exist_ok=True)
 
     metrics: dict[str, Any] = {}
     scores = {}
     kitti_results = {}
     for seq in sequences:
-        T_est = predict_sequence(model, seq, decoder=args.decoder, window=args.window)
+        T_est = predict_sequence(model, seq, decoder=args.decoder, window=args.window, cache_dir=data.cache_dir)
         T_gt = seq.T_world_cam
+        if args.kitti_devkit_layout is not None:
+            write_kitti(args.kitti_devkit_layout / "data" / f"{seq.name.removeprefix('kitti_')}.txt", T_est)
         write_kitti(args.out / f"{seq.name}_est.kitti.txt", T_est)
         write_kitti(args.out / f"{seq.name}_gt.kitti.txt", T_gt)
         write_tum(args.out / f"{seq.name}_est.tum.txt", seq.times_s, T_est)
@@ -170,7 +195,7 @@ def _run(args: argparse.Namespace) -> int:
     table = results_table_markdown({method: scores}, sequences=[s.name for s in sequences])
     (args.out / "results.md").write_text(table + "\n")
     summary = {"checkpoint": str(args.checkpoint), "decoder": args.decoder or model.default_decoder,
-               "dataset": data.kind, "sequences": metrics}
+               "dataset": data.kind, "device": device, "sequences": metrics}
     (args.out / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(table)
     return 0

@@ -38,7 +38,7 @@ from dbvio_runtime.errors import DbvioRuntimeError
 
 from . import ddp as ddp_mod
 from .checkpoint import capture_rng_state, git_commit, load_checkpoint_dict, remove_stale_temp_files, restore_rng_state, save_checkpoint
-from .config import ConfigError, StageConfig, TrainConfig, resolve_amp
+from .config import ConfigError, StageConfig, TrainConfig, resolve_precision
 from .stages import apply_stage, make_optimizer, make_scheduler
 
 CHECKPOINT_DIR = "checkpoints"
@@ -82,7 +82,9 @@ class SeededItems(Dataset):
     """Wraps a dataset so item ``i`` of epoch ``e`` sees RNGs seeded from (seed, stage, e, i).
 
     The global RNG states are saved and restored around the item, so in-process loading
-    (``num_workers = 0``) does not perturb the model's dropout stream either.
+    (``num_workers = 0``) does not perturb the model's dropout stream either.  The key may be
+    ``(stage, epoch, i)`` (:class:`EpochTaggedSampler`): persistent workers hold their own copy of
+    this object, so the epoch must travel with the index, not as an attribute set in the main process.
     """
 
     def __init__(self, dataset: Dataset, seed: int):
@@ -94,14 +96,60 @@ class SeededItems(Dataset):
     def __len__(self) -> int:
         return len(self.dataset)  # type: ignore[arg-type]
 
-    def __getitem__(self, idx: int):
-        s = _derived_seed(self.seed, self.stage, self.epoch, idx)
+    def __getitem__(self, idx):
+        stage, epoch = self.stage, self.epoch
+        if isinstance(idx, tuple):
+            stage, epoch, idx = idx
+        s = _derived_seed(self.seed, stage, epoch, idx)
         saved = capture_rng_state()
         try:
             seed_everything(s)
             return self.dataset[idx]
         finally:
             restore_rng_state(saved)
+
+
+class EpochTaggedSampler(torch.utils.data.Sampler):
+    """Yields ``(stage, epoch, index)`` from the wrapped sampler (see :class:`SeededItems`)."""
+
+    def __init__(self, sampler, items: SeededItems):
+        self.sampler, self.items = sampler, items
+
+    def __iter__(self):
+        st, ep = self.items.stage, self.items.epoch
+        return ((st, ep, int(i)) for i in self.sampler)
+
+    def __len__(self) -> int:
+        return len(self.sampler)
+
+
+def cuda_setup(device: torch.device) -> dict[str, Any]:
+    """On CUDA: ``cudnn.benchmark`` (fixed input sizes: the fastest kernels are picked once) and TF32
+    matmuls / convolutions (Ampere+: ~8x the fp32 throughput at 10-bit mantissa, fine for SGD);
+    returns what was set, for the run's metadata (``meta["cuda"]``).  Nothing on CPU."""
+    if device.type != "cuda":
+        return {}
+    torch.backends.cudnn.benchmark = True
+    torch.backends.cuda.matmul.allow_tf32 = True
+    torch.backends.cudnn.allow_tf32 = True
+    props = torch.cuda.get_device_properties(device)
+    return {"device": props.name, "capability": f"{props.major}.{props.minor}",
+            "memory_gib": round(props.total_memory / 2**30, 1), "cuda": torch.version.cuda,
+            "cudnn": torch.backends.cudnn.version(), "cudnn_benchmark": True, "tf32": True,
+            "bf16_supported": bool(torch.cuda.is_bf16_supported())}
+
+
+def make_precision(device_type: str, precision: str):
+    """``(autocast context, GradScaler or None)`` for ``precision`` ("bf16" | "fp16" | "fp32").
+
+    fp16's 5-bit exponent flushes small gradients to zero, so it trains under loss scaling
+    (``torch.amp.GradScaler``); bf16 has fp32's range and needs none.
+    """
+    if precision == "fp32":
+        return nullcontext(), None
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float16
+    scaler = torch.amp.GradScaler(device_type) if precision == "fp16" else None
+    return torch.autocast(device_type, dtype=dtype), scaler
 
 
 def _worker_init(worker_id: int) -> None:
@@ -201,6 +249,7 @@ def _build_dataset(cfg: TrainConfig, mcfg, sequences) -> Dataset:
         augment=cfg.data.augment,
         depth_norm=mcfg.depth_normalisation,
         seed=cfg.seed,
+        cache_dir=cfg.data.cache_dir,
     )
 
 
@@ -259,10 +308,13 @@ def train(
     progress: bool = True,
     resume: bool | str | Path = False,
     stop_after_steps: int | None = None,
+    val_sequences: TypingSequence | None = None,
 ) -> TrainResult:
     """Train ``train_cfg``'s stages; checkpoints and ``metrics.csv`` go to ``out_dir``.
 
     ``train_sequences``: in-memory ``Sequence`` objects (else built from ``train_cfg.data``).
+    ``val_sequences``: held-out sequences for ``val_every_epochs`` (else ``data.val_sequences``,
+    else the test sequences, built from the config; see :class:`Validator`).
     ``resume``: True = ``out_dir/checkpoints/last.pt``, or a checkpoint path.
     ``stop_after_steps``: stop (with a checkpoint) once the global step count reaches it --
     an interruption on purpose, used by tests and by time-sliced jobs.
@@ -273,6 +325,10 @@ def train(
 
     train_cfg.validate()
     out_dir = Path(out_dir)
+    if train_cfg.device == "cuda" and not torch.cuda.is_available():  # before any data is read (minutes)
+        raise TrainingError("config device = 'cuda' but torch sees no CUDA device (a CPU-only torch build? "
+                            f"torch {torch.__version__}, built for CUDA {torch.version.cuda}); install the CUDA "
+                            "build (README) or set device = 'cpu'")
     ctx = ddp_mod.init_distributed(train_cfg.device)
     try:
         if ctx.is_main:
@@ -287,6 +343,8 @@ def train(
                 raise TrainingError(f"{ckpt_path}: checkpoint model config differs from the config's model")
 
         seed_everything(train_cfg.seed + ctx.rank)
+        device = _device(train_cfg)
+        cuda_meta = cuda_setup(device)
         sequences = train_sequences
         if sequences is None:
             from .sources import build_sequences
@@ -294,14 +352,23 @@ def train(
             sequences = build_sequences(train_cfg.data, "train")
         items = SeededItems(_build_dataset(train_cfg, mcfg, sequences), train_cfg.seed)
         model = DBVIO(mcfg)
-        device = _device(train_cfg)
         meta = {
             "dataset": train_cfg.data.kind,
             "sequences": [getattr(s, "name", str(i)) for i, s in enumerate(sequences)],
             "commit": git_commit() or "",
             "world_size": ctx.world_size,
+            "global_batch": train_cfg.batch_size * ctx.world_size,
             "metrics": {},
         }
+        if cuda_meta:
+            meta["cuda"] = cuda_meta
+        if ctx.is_main:
+            # DDP averages gradients over ranks: one optimiser step sees batch_size x world_size windows and
+            # the configured LR applies to that global batch as it is (no automatic scaling)
+            _LOG.info("global batch %d = %d per rank x %d rank(s); learning rates as configured (per step of the "
+                      "global batch, not scaled with the world size: scale lr_schedule yourself, e.g. linearly, "
+                      "when you change the global batch)", train_cfg.batch_size * ctx.world_size,
+                      train_cfg.batch_size, ctx.world_size)
         meta.update(_rig_meta(sequences, mcfg))
         if mcfg.use_dgf:  # which depth source the DGF inputs came from (dbvio-depth's manifest); export copies it
             from dbvio_runtime.depth_provenance import common_source
@@ -314,7 +381,16 @@ def train(
             model.load_state_dict(ckpt["model"])
             position = (int(ckpt["stage"]), int(ckpt["epoch"]), int(ckpt["batch"]))
             step = int(ckpt["step"])
+            if "validation" in (ckpt.get("meta") or {}):
+                meta["validation"] = ckpt["meta"]["validation"]  # the best so far survives a resume
         model.to(device)
+        validator = None
+        if train_cfg.val_every_epochs and ctx.is_main:
+            if val_sequences is None:
+                from .sources import build_sequences
+
+                val_sequences = build_sequences(train_cfg.data, "val")
+            validator = Validator(train_cfg, list(val_sequences), out_dir, meta)
         log = MetricsLog(out_dir, ctx.is_main, keep_up_to_step=step if ckpt is not None else 0)
 
         last_path = out_dir / CHECKPOINT_DIR / LAST_CHECKPOINT
@@ -327,6 +403,7 @@ def train(
                 start=(position[1], position[2]) if stage_i == position[0] else (0, 0),
                 resume_ckpt=ckpt if (ckpt is not None and stage_i == position[0]) else None,
                 step=step, last_path=last_path, progress=progress, stop_after_steps=stop_after_steps,
+                validator=validator,
             )
             step, stopped = out
             if stopped:
@@ -346,6 +423,60 @@ def train(
         ddp_mod.shutdown(ctx)
 
 
+class Validator:
+    """Validation on held-out sequences every ``val_every_epochs`` epochs, keeping the best checkpoint.
+
+    The rule: per stage, ``checkpoints/best_<stage>.pt`` is the checkpoint after the validation with
+    the lowest mean ``best_metric`` over the validation sequences (``t_rel``: KITTI t_rel %; ``r_rel``:
+    deg/100 m; ``ate``: ATE RMSE m, no alignment), ties keeping the earlier.  KITTI's t_rel / r_rel need a
+    sequence longer than the shortest segment (100 m; EuRoC-sized: 20 m); where a sequence is shorter, the
+    mean ATE is used instead and recorded as such (it is a function of the data only, so every
+    validation of a run uses the same metric).  Each result is appended to ``validation.csv`` and to
+    ``meta["validation"]`` (rank 0 only: the other ranks wait at the checkpoint's barrier).
+    """
+
+    KEYS = {"t_rel": "t_rel_pct", "r_rel": "r_rel_deg_per_100m", "ate": "ate_rmse_m"}
+
+    def __init__(self, cfg: TrainConfig, sequences: list, out_dir: Path, meta: dict[str, Any]):
+        if not sequences:
+            raise ConfigError("val_every_epochs is set but there are no validation sequences "
+                              "(data.val_sequences / test_sequences / synthetic_num_test)")
+        self.cfg, self.sequences, self.path, self.meta = cfg, sequences, out_dir / "validation.csv", meta
+        meta.setdefault("validation", {"rule": f"lowest mean {cfg.best_metric} per stage (ties: earlier)",
+                                       "history": [], "best": {}})
+
+    def run(self, model, stage: StageConfig, epoch: int, step: int) -> bool:
+        """Validate now; True when this is the stage's best so far."""
+        from .evaluate import _lengths_for, evaluate_sequence, predict_sequence
+
+        rows = {}
+        for seq in self.sequences:
+            T = predict_sequence(model, seq, decoder=stage.decoder, cache_dir=self.cfg.data.cache_dir)
+            rows[seq.name] = evaluate_sequence(seq.T_world_cam, T, _lengths_for(self.cfg.data.kind, seq.T_world_cam))
+        metric = self.cfg.best_metric
+        vals = [r[self.KEYS[metric]] for r in rows.values()]
+        if any(v is None for v in vals):
+            metric, vals = "ate", [r["ate_rmse_m"] for r in rows.values()]
+        value = float(np.mean(vals))
+        rec = {"stage": stage.name, "epoch": epoch, "step": step, "metric": metric, "value": value,
+               **{f"{n}:{k}": r[self.KEYS[k]] for n, r in rows.items() for k in self.KEYS}}
+        v = self.meta["validation"]
+        v["history"].append(rec)
+        best = v["best"].get(stage.name)
+        improved = best is None or value < best["value"]
+        if improved:
+            v["best"][stage.name] = {"epoch": epoch, "step": step, "metric": metric, "value": value}
+        new = not self.path.is_file()
+        with self.path.open("a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rec))
+            if new:
+                w.writeheader()
+            w.writerow(rec)
+        _LOG.info("validation stage %s epoch %d: mean %s %.4g%s", stage.name, epoch, metric, value,
+                  " (best)" if improved else "")
+        return improved
+
+
 def _device(cfg: TrainConfig) -> torch.device:
     if cfg.device == "cpu":
         return torch.device("cpu")
@@ -361,7 +492,7 @@ def _copy_checkpoint(src: Path, dst: Path) -> None:
 def _run_stage(
     ctx, cfg: TrainConfig, stage_i: int, stage: StageConfig, model, mcfg, items: SeededItems, loss_cls,
     log: MetricsLog, meta: dict, timing: dict, start: tuple[int, int], resume_ckpt, step: int,
-    last_path: Path, progress: bool, stop_after_steps: int | None,
+    last_path: Path, progress: bool, stop_after_steps: int | None, validator: "Validator | None" = None,
 ) -> tuple[int, bool]:
     """Run one stage from (epoch, batch) = ``start``; returns (global step, stopped early)."""
     model.freeze_frontend(stage.freeze_frontend)
@@ -388,11 +519,17 @@ def _run_stage(
     loss_fn = loss_cls(alpha=stage.alpha, lambda1=stage.lambda1, lambda2=stage.lambda2)
     device = next(model.parameters()).device
     amp = stage.amp_mode(cfg.amp)
-    use_bf16 = resolve_amp(amp, device.type)
-    meta.setdefault("precision", {})[stage.name] = {"amp": amp, "bf16": use_bf16}
+    precision = resolve_precision(amp, device.type)
+    autocast, scaler = make_precision(device.type, precision)
+    if scaler is not None and resume_ckpt is not None and resume_ckpt.get("grad_scaler") \
+            and int(resume_ckpt["optimizer_stage"]) == stage_i:
+        scaler.load_state_dict(resume_ckpt["grad_scaler"])
+    meta.setdefault("precision", {})[stage.name] = {"amp": amp, "bf16": precision == "bf16", "dtype": precision,
+                                                    "grad_scaler": scaler is not None}
     if ctx.is_main:
-        _LOG.info("stage %s: amp=%s -> %s on %s", stage.name, amp, "bf16 autocast" if use_bf16 else "fp32", device.type)
-    autocast = torch.autocast(device.type, dtype=torch.bfloat16) if use_bf16 else nullcontext()
+        _LOG.info("stage %s: amp=%s -> %s on %s", stage.name, amp,
+                  {"bf16": "bf16 autocast", "fp16": "fp16 autocast + GradScaler", "fp32": "fp32"}[precision],
+                  device.type)
     bar = None
     if progress and ctx.is_main:
         from tqdm.auto import tqdm
@@ -403,23 +540,25 @@ def _run_stage(
     def save(position: tuple[int, int, int]) -> None:
         rngs = ddp_mod.all_gather_objects(ctx, capture_rng_state())
         if ctx.is_main:
-            save_checkpoint(
-                _checkpoint_payload(model, mcfg, cfg, optimizer, scheduler, rngs, position, stage_i, step, meta),
-                last_path,
-            )
+            payload = _checkpoint_payload(model, mcfg, cfg, optimizer, scheduler, rngs, position, stage_i, step, meta)
+            if scaler is not None:
+                payload["grad_scaler"] = scaler.state_dict()
+            save_checkpoint(payload, last_path)
         ddp_mod.barrier(ctx)
 
     epoch0, batch0 = start
+    # one loader per stage: with workers they persist across epochs (no re-fork, no re-opened caches);
+    # the epoch reaches them through the sampler's (stage, epoch, index) keys
+    gen = torch.Generator().manual_seed(_derived_seed(cfg.seed, stage_i, ctx.rank) % 2**63)
+    loader = DataLoader(items, batch_size=cfg.batch_size, sampler=EpochTaggedSampler(sampler, items),
+                        num_workers=cfg.num_workers, generator=gen, worker_init_fn=_worker_init, drop_last=False,
+                        pin_memory=device.type == "cuda", persistent_workers=cfg.num_workers > 0)
     try:
         for epoch in range(epoch0, stage.epochs):
             items.stage, items.epoch = stage_i, epoch
             sampler.set_epoch(epoch)
             first = batch0 if epoch == epoch0 else 0
             sampler.set_start(first * cfg.batch_size)
-            gen = torch.Generator().manual_seed(_derived_seed(cfg.seed, stage_i, epoch, ctx.rank) % 2**63)
-            loader = DataLoader(items, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.num_workers,
-                                generator=gen, worker_init_fn=_worker_init, drop_last=False,
-                                pin_memory=device.type == "cuda")
             model.train()
             batch_i = first
             t_data = time.perf_counter()
@@ -430,7 +569,8 @@ def _run_stage(
                 timing["data_s"] += t_step - t_data
                 lr = optimizer.param_groups[0]["lr"]  # the rate this step uses
                 batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-                parts = _train_step(net, model, batch, stage, mcfg, loss_fn, optimizer, scheduler, params, cfg, autocast)
+                parts = _train_step(net, model, batch, stage, mcfg, loss_fn, optimizer, scheduler, params, cfg, autocast,
+                                    scaler)
                 n = int(batch["rgb"].shape[0])
                 timing["samples"] += n
                 step += 1
@@ -451,8 +591,12 @@ def _run_stage(
                     if stop:
                         return step, True
                 t_data = time.perf_counter()
-            if not (cfg.checkpoint_every_steps and step % cfg.checkpoint_every_steps == 0):
+            due = cfg.val_every_epochs and (epoch + 1) % cfg.val_every_epochs == 0
+            improved = validator.run(model, stage, epoch, step) if (due and validator is not None) else False
+            if due or not (cfg.checkpoint_every_steps and step % cfg.checkpoint_every_steps == 0):
                 save(_next_position(cfg, stage_i, epoch, steps_per_epoch, steps_per_epoch))
+            if improved and ctx.is_main:
+                _copy_checkpoint(last_path, last_path.parent / f"best_{stage.name}.pt")
     finally:
         if bar is not None:
             bar.close()
@@ -461,9 +605,9 @@ def _run_stage(
 
 def _train_step(
     net: nn.Module, model, batch: dict, stage: StageConfig, mcfg, loss_fn, optimizer, scheduler,
-    params: list, cfg: TrainConfig, autocast,
+    params: list, cfg: TrainConfig, autocast, scaler=None,
 ) -> dict[str, float]:
-    """One optimiser step on one batch; returns the loss parts as floats."""
+    """One optimiser step on one batch; returns the loss parts as floats (``scaler``: fp16 loss scaling)."""
     from dbvio_train.losses import gaussian_nll
 
     rgb, imu, target = batch["rgb"], batch["imu"], batch["rel_pose"]
@@ -477,7 +621,12 @@ def _train_step(
         pred, *logvar, _ = net(rgb, depth, imu, phi, decoder=stage.decoder, return_logvar=uncertain)
     loss, parts = loss_fn(pred.float(), target)
     nll = gaussian_nll(pred, logvar[0], target) if uncertain else None
-    (loss if nll is None else loss + nll).backward()
+    total = loss if nll is None else loss + nll
+    if scaler is not None:
+        scaler.scale(total).backward()
+        scaler.unscale_(optimizer)  # clip the true gradients
+    else:
+        total.backward()
     if cfg.grad_clip_norm > 0:
         # the variance heads apart: their gradient must not change how the pose path is clipped
         var_ids = {id(p) for p in model.variance_parameters()}
@@ -485,7 +634,11 @@ def _train_step(
         torch.nn.utils.clip_grad_norm_(pose_params, cfg.grad_clip_norm)
         if len(pose_params) < len(params):
             torch.nn.utils.clip_grad_norm_([p for p in params if id(p) in var_ids], cfg.grad_clip_norm)
-    optimizer.step()
+    if scaler is not None:
+        scaler.step(optimizer)  # skipped when the scaled gradients overflowed; the scale then shrinks
+        scaler.update()
+    else:
+        optimizer.step()
     scheduler.step()
     out = {"loss": float(loss.detach())}  # the paper's loss; the NLL is logged beside it
     out.update({f"loss_{k}": float(v) for k, v in parts.items() if k != "total"})
