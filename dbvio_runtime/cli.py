@@ -107,7 +107,7 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
                  gravity_window_s: float = GRAVITY_ALIGN_WINDOW_S, depth: str | None = None,
                  camchain: str | Path | None = None, focal_px: float | None = None, remap: bool = True,
                  match_rate: bool = True, on_step: Callable[..., None] | None = None, sequence: Any = None,
-                 kitti_raw: str | Path | None = None):
+                 kitti_raw: str | Path | None = None, stereo_scale: float = 1.0):
     """Run the model over the sequence; returns the odometer (its ``trajectory`` holds the result).
 
     The sequence's own rig (:mod:`dbvio_runtime.sequence_rig`: ``sensor.yaml`` files, or the
@@ -167,7 +167,7 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
         elif mode == "stereo":
             from .stereo import StereoDepthSource
 
-            stereo = StereoDepthSource(rig.camera, rig.right, rig.T_right_left)
+            stereo = StereoDepthSource(rig.camera, rig.right, rig.T_right_left, rectified_scale=stereo_scale)
     camera = None
     if rig.camera is not None and remap:
         if manifest.camera is None:
@@ -291,6 +291,8 @@ def main(argv: list[str] | None = None) -> int:
                          "depth0, else stereo if it has cam1")
     ap.add_argument("--camchain", default=None, help="Kalibr camchain-imucam.yaml (camera model, T_cam_imu, "
                     "timeshift_cam_imu; cam1 for stereo): overrides the sequence's sensor.yaml files")
+    ap.add_argument("--stereo-scale", type=float, default=1.0, help="--depth stereo: match at this fraction of the "
+                    "camera's resolution (0.5: ~8x faster, ~1.4x the error; benchmarks/stereo_depth.py)")
     ap.add_argument("--focal-px", type=float, default=None, help="the camera's focal length in pixels, for metric "
                     "depth presets (metric3d rescales its canonical-focal output by it)")
     ap.add_argument("--no-remap", action="store_true", help="resize frames to the input size instead of "
@@ -334,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
                            args.depth_preset, args.gravity_window_s, depth=args.depth, camchain=args.camchain,
                            focal_px=args.focal_px, remap=not args.no_remap, match_rate=not args.keep_rate,
                            on_step=(lambda *a: [h(*a) for h in hooks]) if hooks else None, sequence=bag,
-                           kitti_raw=args.kitti_raw)
+                           kitti_raw=args.kitti_raw, stereo_scale=args.stereo_scale)
         odo.write_trajectory(args.out, args.format)
         if args.format == "kitti":
             from .trajectory_io import write_times

@@ -223,6 +223,9 @@ def test_dbvio_run_depth_modes_and_stereo_end_to_end(model_dir, tmp_path, capsys
     auto = P
     assert run_main([str(model_dir), str(stereo_dir), "--out", str(out), "--quiet", "--depth", "stereo"]) == 0
     np.testing.assert_allclose(read_tum(out)[1], auto, atol=1e-9)
+    # matching at half resolution is another depth map, so another trajectory
+    assert run_main([str(model_dir), str(stereo_dir), "--out", str(out), "--quiet", "--stereo-scale", "0.5"]) == 0
+    assert np.abs(read_tum(out)[1] - auto).max() > 1e-7
     # stereo depth differs from rendered depth, so the trajectory does too (depth reaches the network)
     full_dir = _write(seq, tmp_path / "full")
     run_main([str(model_dir), str(full_dir), "--out", str(out), "--quiet", "--depth", "given"])
