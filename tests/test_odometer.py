@@ -150,7 +150,8 @@ def test_memory_arena_modes_agree(full):
     stream = make_stream(8, seed=9)
     outs = {}
     for mode in ("shared", "session", "off"):
-        odo = Odometer.from_dir(full[1], options=OdometerOptions(threads=1, parallel=False, memory_arena=mode))
+        odo = Odometer.from_dir(full[1], options=OdometerOptions(threads=1, parallel=False, memory_arena=mode,
+                                                                 backend="onnxruntime"))  # an onnxruntime setting
         entry = odo._sessions["rgb_encoder"].session.get_session_options()
         assert entry.enable_cpu_mem_arena == (mode != "off")
         if mode == "shared":
