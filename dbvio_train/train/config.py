@@ -163,6 +163,11 @@ class TrainConfig:
     num_workers: int = 0
     checkpoint_every_steps: int = 0  # 0 = at the end of every epoch only
     log_every_steps: int = 1
+    #: optional FlowNetS(-BN) checkpoint file (the public flownets_bn layout: {"state_dict": {conv1.0.weight,
+    #: ...}}) whose convolutions initialise the RGB encoder and, first layer frame-averaged, the depth encoder
+    #: of a fresh run (dbvio_train.model.load_flownet_state_dict), as VS-VIO and the paper's lineage do;
+    #: relative to the config file.  None = random initialisation
+    flownet_init: str | None = None
     #: validate on data.val_sequences (default: the test sequences) every N epochs of every stage (0 = off)
     val_every_epochs: int = 0
     #: the rule that keeps checkpoints/best.pt: the lowest value of this validation metric, averaged over
@@ -263,7 +268,12 @@ def resolve_paths(cfg: TrainConfig, base: str | Path) -> TrainConfig:
            if isinstance(v := getattr(cfg.data, k), str) and not Path(v).expanduser().is_absolute()}
     fix.update({k: str(Path(v).expanduser()) for k in ("root", "raw_root", "cache_dir")
                 if isinstance(v := getattr(cfg.data, k), str) and v.startswith("~")})
-    return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, **fix)) if fix else cfg
+    if fix:
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, **fix))
+    f = cfg.flownet_init
+    if isinstance(f, str) and not Path(f).expanduser().is_absolute():
+        cfg = dataclasses.replace(cfg, flownet_init=str((base / f).resolve()))
+    return cfg
 
 
 def resolve_precision(mode: str, device_type: str) -> str:

@@ -383,6 +383,10 @@ def train(
             step = int(ckpt["step"])
             if "validation" in (ckpt.get("meta") or {}):
                 meta["validation"] = ckpt["meta"]["validation"]  # the best so far survives a resume
+            if "flownet_init" in (ckpt.get("meta") or {}):
+                meta["flownet_init"] = ckpt["meta"]["flownet_init"]
+        elif train_cfg.flownet_init:
+            meta["flownet_init"] = init_from_flownet(model, train_cfg.flownet_init)
         model.to(device)
         validator = None
         if train_cfg.val_every_epochs and ctx.is_main:
@@ -421,6 +425,37 @@ def train(
         return TrainResult(path, list(log.rows), model, finished, timing)
     finally:
         ddp_mod.shutdown(ctx)
+
+
+def init_from_flownet(model, path: str | Path) -> dict[str, Any]:
+    """Initialise the visual encoders from a FlowNetS(-BN) checkpoint file (the ``flownet_init`` key).
+
+    Why: the paper's lineage (DeepVO, VS-VIO) starts its encoders from FlowNetS trained on optical
+    flow; a user supplies that file (no weights are downloaded).  Loaded with ``weights_only=True``
+    (no code in the file runs) by :func:`dbvio_train.model.load_flownet_state_dict`; returns what was
+    loaded, for ``meta["flownet_init"]``.
+    """
+    from dbvio_runtime.manifest import sha256_file
+    from dbvio_train.model import load_flownet_state_dict
+
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError("flownet_init: no such checkpoint file", p)
+    try:
+        sd = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as e:  # pickled code, a truncated file, not a torch file
+        raise ConfigError(f"flownet_init: cannot load it as a weights-only torch checkpoint: {e}", p) from None
+    if not isinstance(sd, dict):
+        raise ConfigError(f"flownet_init: expected a state dict, got {type(sd).__name__}", p)
+    try:
+        out = {"path": str(p), "sha256": sha256_file(p),
+               "rgb_encoder": len(load_flownet_state_dict(model.rgb_encoder, sd))}
+        if getattr(model, "depth_encoder", None) is not None:
+            out["depth_encoder"] = len(load_flownet_state_dict(model.depth_encoder, sd))
+    except DbvioRuntimeError as e:
+        raise ConfigError(f"flownet_init: {e}", p) from None
+    _LOG.info("encoders initialised from FlowNetS %s (%s tensors)", p, out)
+    return out
 
 
 class Validator:
