@@ -319,3 +319,15 @@ def test_threads_are_validated(fp32):
     for bad in (0, -1, True, 1.5):
         with pytest.raises(ValueError):
             OpenVinoSession(g, fp32.graph_path(g), threads=bad)
+
+
+def test_per_graph_benchmark_times_both_backends(full):
+    from benchmarks.openvino_graphs import measure, render
+
+    res = measure(full[1], repeats=1, threads=(1,))
+    fp32 = res["medians_ms"]["fp32"]
+    assert {"rgb_encoder", "branch_rot", "encoders_side_by_side"} <= set(fp32)
+    assert all(d[th][be] > 0 for d in fp32.values() for th in d for be in ("ort", "openvino"))
+    assert all(v["max_abs_diff"] <= _bound(np.array(v["max_abs_output"]), FP32_RTOL, FP32_ATOL)
+               for k, v in res["diffs"].items() if k.startswith("fp32/"))
+    assert "rgb_encoder" in render(res)
