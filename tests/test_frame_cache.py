@@ -67,3 +67,24 @@ def test_cache_lock_waits_for_a_live_builder_and_takes_over_a_dead_one(tmp_path,
     os.utime(lock, (old, old))  # a dead builder's lock
     rgb, depth = fc.get_or_build("k", 2, 8, 8, False, lambda i: (np.full((3, 8, 8), i, np.uint8), None))
     assert rgb.shape == (2, 3, 8, 8) and rgb[1, 0, 0, 0] == 1 and depth is None and not lock.exists()
+
+
+def test_raw_frames_finished_on_the_device_equal_the_float_items(tmp_path, kitti00):
+    """raw_frames=True ships uint8 frames + augmentation parameters; finish_on_device (the trainer, on its
+    device) gives the default items bit for bit, augmentation included."""
+    from dbvio_train.data.windows import finish_on_device
+    from dbvio_train.train.loop import SeededItems
+
+    _, seq = _kitti_with_depth(tmp_path, kitti00)
+    kw = dict(seq_len=4, k=10, height=8, width=16, use_depth=True, depth_norm=DepthNormalisation(), augment=True)
+    ref = SeededItems(VioWindowDataset([seq], **kw), seed=5)
+    raw = SeededItems(VioWindowDataset([seq], raw_frames=True, cache_dir=tmp_path / "c", **kw), seed=5)
+    for i in range(len(ref)):
+        a = ref[(0, 1, i)]
+        b = raw[(0, 1, i)]
+        assert b["rgb_u8"].dtype == torch.uint8 and b["depth"].dtype == torch.float16
+        batch = torch.utils.data.default_collate([b, b])
+        got = finish_on_device(batch)
+        torch.testing.assert_close(got["rgb"][0], a["rgb"], rtol=0, atol=0)
+        torch.testing.assert_close(got["depth"][1], a["depth"], rtol=1e-3, atol=1e-4)
+        assert "aug" not in got and "rgb_u8" not in got

@@ -195,6 +195,7 @@ class VioWindowDataset(Dataset):
         depth_norm: DepthNormalisation | None = None,
         seed: int = 0,
         cache_dir: str | Path | None = None,
+        raw_frames: bool = False,
     ):
         if seq_len < 2:
             raise InputError(f"seq_len must be >= 2 frames, got {seq_len}")
@@ -209,6 +210,9 @@ class VioWindowDataset(Dataset):
         self.augmentation = Augmentation() if augment is True else (augment or None)
         self._rng = np.random.default_rng(seed)
         self.cache = FrameCache(cache_dir) if cache_dir is not None else None
+        #: items carry ``rgb_u8`` (uint8) + ``aug`` parameters instead of float ``rgb``; the trainer finishes
+        #: them on its device (:func:`finish_on_device`): 4x less to copy, normalisation on the GPU
+        self.raw_frames = bool(raw_frames)
         self.sequences = list(sequences)
         self._arrays = [self._prepare(s) for s in self.sequences]
         self.index: list[tuple[int, int]] = []
@@ -277,18 +281,27 @@ class VioWindowDataset(Dataset):
         si, s = self.index[idx]
         a = self._arrays[si]
         L = self.seq_len
-        # same float32 arithmetic as preprocess_rgb, so un-augmented items equal it bit for bit
-        rgb = a.rgb_u8[s : s + L].astype(np.float32) * np.float32(RGB_SCALE) + np.float32(RGB_OFFSET)
-        if self.augmentation is not None:
-            rgb = self._augment(rgb)
+        out: dict[str, torch.Tensor] = {}
+        if self.raw_frames:
+            out["rgb_u8"] = torch.from_numpy(np.array(a.rgb_u8[s : s + L]))  # a private copy of the window
+            if self.augmentation is not None:
+                gain, bias = self._augment_params(L)
+                out["aug"] = torch.from_numpy(np.r_[gain.reshape(-1), np.float32(bias)].astype(np.float32))
+        else:
+            # same float32 arithmetic as preprocess_rgb, so un-augmented items equal it bit for bit
+            rgb = a.rgb_u8[s : s + L].astype(np.float32) * np.float32(RGB_SCALE) + np.float32(RGB_OFFSET)
+            if self.augmentation is not None:
+                rgb = self._augment(rgb)
+            out["rgb"] = torch.from_numpy(np.ascontiguousarray(rgb))
         if a.depth is not None:
-            depth = a.depth[s : s + L].astype(np.float32)
+            depth = a.depth[s : s + L]
+            depth = np.array(depth) if self.raw_frames else depth.astype(np.float32)
         else:
             depth = np.zeros((L, 1, self.height, self.width), dtype=np.float32)
         T = a.T_world_cam[s : s + L]
         T_start_cam = se3_inverse(T[0]) @ T
         return {
-            "rgb": torch.from_numpy(np.ascontiguousarray(rgb)),
+            **out,
             "depth": torch.from_numpy(np.ascontiguousarray(depth)),
             "imu": torch.from_numpy(a.imu[s : s + L - 1].copy()),
             "phi": torch.from_numpy(a.phi[s : s + L - 1].copy()),
@@ -296,11 +309,41 @@ class VioWindowDataset(Dataset):
             "T_start_cam": torch.from_numpy(T_start_cam.astype(np.float32)),
         }
 
-    def _augment(self, rgb: NDArray[np.float32]) -> NDArray[np.float32]:
+    def _augment_params(self, n: int) -> tuple[NDArray[np.float32], float]:
+        """Per-frame gains ``(n, 1, 1, 1)`` float32 and one bias, from the item's (seeded) torch RNG."""
         aug = self.augmentation
         rng = np.random.default_rng(int(torch.randint(0, 2**31 - 1, ()).item()))  # per-worker torch seed
         gain = 1.0 + rng.uniform(-aug.brightness_gain, aug.brightness_gain)
-        gain = gain * (1.0 + rng.uniform(-aug.per_frame_gain, aug.per_frame_gain, size=(rgb.shape[0], 1, 1, 1)))
+        gain = gain * (1.0 + rng.uniform(-aug.per_frame_gain, aug.per_frame_gain, size=(n, 1, 1, 1)))
         bias = rng.uniform(-aug.brightness_bias, aug.brightness_bias)
-        x = (rgb - np.float32(RGB_OFFSET)) * gain.astype(np.float32) + np.float32(bias)
+        return gain.astype(np.float32), bias
+
+    def _augment(self, rgb: NDArray[np.float32]) -> NDArray[np.float32]:
+        gain, bias = self._augment_params(rgb.shape[0])
+        x = (rgb - np.float32(RGB_OFFSET)) * gain + np.float32(bias)
         return (np.clip(x, 0.0, 1.0) + np.float32(RGB_OFFSET)).astype(np.float32)
+
+
+def finish_on_device(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """A batch of ``raw_frames`` items, already on the training device -> the float items of the default mode.
+
+    The same float32 arithmetic as ``preprocess_rgb`` and ``VioWindowDataset._augment`` (uint8 x 1/255 - 0.5,
+    then ``clip((x + 0.5) * gain + bias, 0, 1) - 0.5``), so a CPU run gives the default mode's batch bit for
+    bit; on a GPU the normalisation and augmentation run there.  Depth (float16 from the cache) -> float32.
+    """
+    if "rgb_u8" not in batch:
+        return batch
+    out = dict(batch)
+    u8 = out.pop("rgb_u8")
+    rgb = u8.to(torch.float32) * torch.tensor(RGB_SCALE, dtype=torch.float32, device=u8.device) \
+        + torch.tensor(RGB_OFFSET, dtype=torch.float32, device=u8.device)
+    aug = out.pop("aug", None)
+    if aug is not None:
+        L = rgb.shape[1]
+        gain = aug[:, :L].reshape(-1, L, 1, 1, 1)
+        bias = aug[:, L].reshape(-1, 1, 1, 1, 1)
+        off = torch.tensor(RGB_OFFSET, dtype=torch.float32, device=u8.device)
+        rgb = torch.clamp((rgb - off) * gain + bias, 0.0, 1.0) + off
+    out["rgb"] = rgb
+    out["depth"] = out["depth"].to(torch.float32)
+    return out

@@ -35,6 +35,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
 from dbvio_runtime.errors import DbvioRuntimeError
+from dbvio_train.data.windows import finish_on_device
 
 from . import ddp as ddp_mod
 from .checkpoint import capture_rng_state, git_commit, load_checkpoint_dict, remove_stale_temp_files, restore_rng_state, save_checkpoint
@@ -250,6 +251,7 @@ def _build_dataset(cfg: TrainConfig, mcfg, sequences) -> Dataset:
         depth_norm=mcfg.depth_normalisation,
         seed=cfg.seed,
         cache_dir=cfg.data.cache_dir,
+        raw_frames=True,  # normalisation and augmentation on the training device (finish_on_device)
     )
 
 
@@ -603,7 +605,7 @@ def _run_stage(
                 t_step = time.perf_counter()
                 timing["data_s"] += t_step - t_data
                 lr = optimizer.param_groups[0]["lr"]  # the rate this step uses
-                batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+                batch = finish_on_device({k: v.to(device, non_blocking=True) for k, v in batch.items()})
                 parts = _train_step(net, model, batch, stage, mcfg, loss_fn, optimizer, scheduler, params, cfg, autocast,
                                     scaler)
                 n = int(batch["rgb"].shape[0])
