@@ -12,7 +12,12 @@ once), checks the inputs and outputs against the manifest and compiles the graph
   convolution whatever the hint.  The int8 folder's *dynamic* products
   (``DynamicQuantizeLinear`` + ``MatMulInteger``: fusion projection, inertial encoders, LSTM
   branches) are not fused: OpenVINO runs them as fp32 ``FullyConnected`` on the converted
-  integers plus the quantisation's min/max/round ops, exact but slower than onnxruntime;
+  integers plus the quantisation's min/max/round ops, exact but slower than onnxruntime, and
+  with the weights held as fp32: the paper fusion graph (27 MiB file) costs +217 MB of RSS
+  and each LSTM branch (15 MiB) ~+200 MB, against +50 MB per QDQ encoder (14 MiB).  Paper
+  int8 runtime, 30 steps, peak RSS: all-OpenVINO 906 MB, OpenVINO encoders + onnxruntime
+  for the rest 366 MB, all-onnxruntime 260-295 MB (the OpenVINO libraries and CPU plugin
+  alone add ~70 MB);
 * ``INFERENCE_NUM_THREADS = threads`` (None: OpenVINO's default, every core), one stream,
   the latency hint;
 * CPU pinning **off**: the runtime runs two one-thread graphs side by side from two Python
