@@ -88,3 +88,14 @@ def test_raw_frames_finished_on_the_device_equal_the_float_items(tmp_path, kitti
         torch.testing.assert_close(got["rgb"][0], a["rgb"], rtol=0, atol=0)
         torch.testing.assert_close(got["depth"][1], a["depth"], rtol=1e-3, atol=1e-4)
         assert "aug" not in got and "rgb_u8" not in got
+
+
+def test_loader_benchmark_runs():
+    import sys
+    from pathlib import Path as _P
+
+    sys.path.insert(0, str(_P(__file__).resolve().parents[1]))
+    from benchmarks.loader_speed import measure
+
+    r = measure(frames=13, workers=0, batch=2)
+    assert r["cold_frames_per_s"] > 0 and r["warm_loader_windows_per_s"] > 0 and r["estimate_needed_windows_per_s"] > 0

@@ -214,7 +214,12 @@ class VioWindowDataset(Dataset):
         #: them on its device (:func:`finish_on_device`): 4x less to copy, normalisation on the GPU
         self.raw_frames = bool(raw_frames)
         self.sequences = list(sequences)
-        self._arrays = [self._prepare(s) for s in self.sequences]
+        # ranks prepare the sequences in rotated orders: with a frame cache each builds a different one first
+        # (per-sequence locks), so N ranks decode N sequences at once instead of queueing on the first
+        rank = int(os.environ.get("RANK", "0")) if self.cache is not None else 0
+        order = [(i + rank) % len(self.sequences) for i in range(len(self.sequences))] if self.sequences else []
+        arrays: dict[int, _SeqArrays] = {i: self._prepare(self.sequences[i]) for i in order}
+        self._arrays = [arrays[i] for i in range(len(self.sequences))]
         self.index: list[tuple[int, int]] = []
         for si, s in enumerate(self.sequences):
             for start in range(0, len(s) - self.seq_len + 1, self.stride):
