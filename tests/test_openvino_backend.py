@@ -122,9 +122,12 @@ def test_odometer_on_openvino_sessions_matches_onnxruntime(full):
     from dbvio_runtime.odometer import Odometer, OdometerOptions, load_sessions
 
     m = Manifest.load(full[1])
-    opts = OdometerOptions(threads=2, graph_cache=None, keep_trajectory=False)
+    # the reference is onnxruntime on every graph (the default, "auto", may pick OpenVINO per graph)
+    opts = OdometerOptions(threads=2, graph_cache=None, keep_trajectory=False, backend="onnxruntime")
     stream = make_stream(n_frames=12, hw=(m.input_height, m.input_width), seed=3)
-    ref = run_odometer(Odometer(m, load_sessions(m, opts), opts), stream)
+    ort = Odometer(m, load_sessions(m, opts), opts)
+    assert all(p != PROVIDERS for p in ort.providers.values())
+    ref = run_odometer(ort, stream)
     ovs = load_openvino_sessions(m, opts)
     odo = Odometer(m, ovs, opts)
     assert set(odo.providers.values()) == {PROVIDERS}
