@@ -351,7 +351,7 @@ def train(
         if sequences is None:
             from .sources import build_sequences
 
-            sequences = build_sequences(train_cfg.data, "train")
+            sequences = build_sequences(train_cfg.data, "train", min_frames=train_cfg.seq_len)
         items = SeededItems(_build_dataset(train_cfg, mcfg, sequences), train_cfg.seed)
         model = DBVIO(mcfg)
         meta = {
