@@ -267,8 +267,8 @@ def _raw_time_of_frame(drive_dir: Path, start: int, times: NDArray, oxts_t0_ns: 
         raise DataFormatError(
             f"no camera clock for the odometry frames: {p} is missing (download the raw drive {stem}_sync, whose "
             "image_02/timestamps.txt ties times.txt to the OXTS clock), or give the offset explicitly "
-            "(config data.kitti_clock_offset_s: raw time of the first odometry frame minus the first OXTS "
-            "stamp, s); it is never guessed", p)
+            "(training config data.kitti_clock_offset_s, or KittiSequence(clock_offset_s=...): raw time of the "
+            "first odometry frame minus the first OXTS stamp, s); it is never guessed", p)
     for kind in ("sync",):
         ts, lines = read_kitti_timestamps(p)
         if ts.size <= start:
@@ -453,15 +453,21 @@ class KittiSequence:
     The IMU comes from the raw drive, exactly as training reads it (:func:`read_kitti_odometry`;
     ``raw_root`` defaults to ``<odometry root>/raw``); ground-truth poses are not needed.  ``rig``:
     ``image_2`` (P2) with ``T_body_cam`` = IMU <- rectified cam0 <- camera 2, and ``image_3`` (P3)
-    as its stereo partner when the folder has it.
+    as its stereo partner when the folder has it.  ``clock_offset_s``: the camera-IMU tie when the
+    ``_sync`` drive's ``image_02/timestamps.txt`` is absent (see :func:`read_kitti_odometry`).
+    ``segments``: the frame ranges no unbridged IMU gap crosses (the IMU over a gap is a straight
+    line: a run across one should reset there).
     """
 
-    def __init__(self, seq_dir: str | Path, raw_root: str | Path | None = None, imu_rate_hz: float = 100.0):
+    def __init__(self, seq_dir: str | Path, raw_root: str | Path | None = None, imu_rate_hz: float = 100.0,
+                 clock_offset_s: float | None = None):
         from .camera import read_kitti_calib
         from .sequence_rig import SequenceRig
 
         self.root = Path(seq_dir)
-        k = read_kitti_odometry(self.root.parent.parent, self.root.name, raw_root, imu_rate_hz, poses=False)
+        k = read_kitti_odometry(self.root.parent.parent, self.root.name, raw_root, imu_rate_hz, poses=False,
+                                clock_offset_s=clock_offset_s)
+        self.segments = k.segments
         self.frame_files = k.frame_files
         self.frame_times_ns = np.rint(k.times_s * 1e9).astype(np.int64)
         self.imu = k.imu

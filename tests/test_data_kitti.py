@@ -192,6 +192,15 @@ def test_camera_imu_clock_is_never_guessed(tmp_path, kitti00):
         seq = load_kitti(paths["odometry"], "00", raw_root=paths["raw"], clock_offset_s=0.35 + times[0])
     assert seq.imu_report.clock.startswith("offset +0.35")
     np.testing.assert_allclose(seq.imu[:, 1:4], gyro_true(seq.imu[:, 0]), atol=2e-6)
+    from dbvio_runtime.kitti_reader import KittiSequence  # dbvio-run's reader: the same rule
+
+    with pytest.raises(DataFormatError, match="never guessed"):
+        KittiSequence(paths["seq"], paths["raw"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        run = KittiSequence(paths["seq"], paths["raw"], clock_offset_s=0.35 + times[0])
+    np.testing.assert_allclose(run.imu, seq.imu)
+    assert run.segments == [(0, N_FRAMES)]
     # the extract drive's own image timestamps do not count (its frame numbering is not the odometry's)
     (paths["drive"] / "image_02").mkdir()
     (paths["drive"] / "image_02" / "timestamps.txt").write_text(_stamp(T0_NS) + "\n")
