@@ -7,7 +7,7 @@
 from __future__ import annotations
 
 from importlib import import_module
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from .errors import (
     CalibrationError,
@@ -25,14 +25,29 @@ from .errors import (
     TimestampError,
 )
 
+if TYPE_CHECKING:  # what type checkers see; at run time these load lazily (``__getattr__``)
+    from .camera import CameraModel
+    from .depth import OnnxDepthSource
+    from .health import StepStatus
+    from .manifest import Manifest
+    from .odometer import Odometer
+    from .options import OdometerOptions
+    from .results import StepResult
+    from .stereo import StereoDepthSource
+    from .stream_state import OdometerState
+    from .trajectory_io import TrajectoryFormat
+
 __version__ = "0.1.0"
 
 _LAZY = {
     "Odometer": ".odometer",
-    "StepResult": ".odometer",
-    "OdometerOptions": ".odometer",
+    "StepResult": ".results",
+    "OdometerOptions": ".options",
+    "OdometerState": ".stream_state",
+    "TrajectoryFormat": ".trajectory_io",
     "Manifest": ".manifest",
     "CameraModel": ".camera",
+    "OnnxDepthSource": ".depth",
     "StereoDepthSource": ".stereo",
     "StepStatus": ".health",
 }

@@ -187,7 +187,7 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
         # when the odometer remaps, else the sequence camera's; --focal-px overrides
         from dataclasses import replace
 
-        remap = getattr(odo, "_remap", None)
+        remap = odo.rig.remap
         f = remap.output.fx if remap is not None else (rig.camera.fx if rig.camera is not None else None)
         if f is None:
             note("metric depth preset without a focal length (no calibration, no --focal-px): depth is not rescaled")

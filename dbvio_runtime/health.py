@@ -4,7 +4,7 @@ Why: learned odometry fails silently on inputs unlike its training data (a black
 saturated IMU, a dropped frame); a downstream EKF or safety monitor needs to be told.  The
 checks are cheap by construction (a few vectorised passes over a sub-sampled image, the
 IMU rows of the window) -- ``benchmarks/status_cost.py`` measures them against the step.
-Thresholds live in :class:`dbvio_runtime.odometer.OdometerOptions` (documented there).
+Thresholds live in :class:`dbvio_runtime.options.OdometerOptions` (documented there).
 
 What to do with a flag (the README says the same):
 
@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 if TYPE_CHECKING:
-    from .odometer import OdometerOptions
+    from .options import OdometerOptions
 
 __all__ = ["StepStatus", "depth_coverage", "frame_status", "image_status", "imu_status"]
 

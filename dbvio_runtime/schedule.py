@@ -29,8 +29,18 @@ from .manifest import RUNTIME_INPUTS, Manifest
 CONV_GRAPHS = ("rgb_encoder", "depth_encoder", "visual_fusion")
 
 Env = Mapping[str, Any]
-#: a graph's own pre-processing: called in the worker right before the graph, returns more inputs
-Prepare = Callable[[], Mapping[str, Any]]
+
+
+class Prepared(Protocol):
+    """What a graph's own pre-processing returns: its ``feeds`` (more graph inputs) and whatever
+    else the caller keeps (e.g. :class:`dbvio_runtime.prepare.RgbInput`)."""
+
+    @property
+    def feeds(self) -> Mapping[str, Any]: ...  # noqa: E704
+
+
+#: a graph's own pre-processing: called in the worker right before the graph
+Prepare = Callable[[], Prepared]
 
 
 class Runnable(Protocol):
@@ -108,37 +118,43 @@ class GraphRunner:
             self._pool = ThreadPoolExecutor(max_workers=self.workers - 1, thread_name_prefix="dbvio-graph")
             self._finalizer = weakref.finalize(self, self._pool.shutdown, wait=False)
 
-    def run(self, env: Env, prepare: Mapping[str, Prepare] | None = None) -> dict[str, Any]:
+    def run(self, env: Env, prepare: Mapping[str, Prepare] | None = None,
+            prepared: dict[str, Prepared] | None = None) -> dict[str, Any]:
         """``env`` plus every graph's outputs (``env`` itself is not modified).
 
         ``prepare[name]()``, if given, runs in the worker that runs graph ``name``, just before
-        it, and returns more inputs (pre-processing that only that graph needs, so it overlaps
-        the other graphs of the level); everything it returns is also in the result.
+        it (pre-processing that only that graph needs, so it overlaps the other graphs of the
+        level); its ``feeds`` join the graph's inputs and the result, and ``prepared``, if
+        given, receives what it returned under ``name``.
         """
         out = dict(env)
         prepare = prepare or {}
+        made: dict[str, Prepared] = {} if prepared is None else prepared
         for level in self.levels:
             if self._pool is None or len(level) == 1:
                 for name in level:
-                    out.update(self._run_one(name, out, prepare))
+                    out.update(self._run_one(name, out, prepare, made))
                 continue
-            out.update(self._run_level(level, out, prepare))
+            out.update(self._run_level(level, out, prepare, made))
         return out
 
-    def _run_one(self, name: str, env: Env, prepare: Mapping[str, Prepare]) -> dict[str, Any]:
+    def _run_one(self, name: str, env: Env, prepare: Mapping[str, Prepare], made: dict[str, Prepared]
+                 ) -> dict[str, Any]:
         if name not in prepare:
             return self._sessions[name].run(env)
-        extra = dict(prepare[name]())
+        made[name] = p = prepare[name]()
+        extra = dict(p.feeds)
         return {**extra, **self._sessions[name].run({**env, **extra})}
 
-    def _run_level(self, level: tuple[str, ...], env: Env, prepare: Mapping[str, Prepare]) -> dict[str, Any]:
+    def _run_level(self, level: tuple[str, ...], env: Env, prepare: Mapping[str, Prepare],
+                   made: dict[str, Prepared]) -> dict[str, Any]:
         assert self._pool is not None
         counter = itertools.count()  # next() on it is atomic under the GIL
         results: dict[str, dict[str, Any]] = {}
 
         def worker() -> None:
             while (i := next(counter)) < len(level):
-                results[level[i]] = self._run_one(level[i], env, prepare)
+                results[level[i]] = self._run_one(level[i], env, prepare, made)
 
         helpers = [self._pool.submit(worker) for _ in range(min(self.workers, len(level)) - 1)]
         error: BaseException | None = None

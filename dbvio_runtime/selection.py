@@ -219,3 +219,20 @@ def open_chosen(manifest: Manifest, spec: GraphSpec, threads: int | None, opts: 
             warnings.warn(f"dbvio_runtime: cannot record the choice for {spec.name!r} in {str(cache_dir)!r} ({e}); "
                           "it will be measured again at the next load", RuntimeWarning, stacklevel=2)
     return best[2], choice
+
+
+def load_sessions(manifest: Manifest, opts: Any, choices: dict[str, Choice] | None = None) -> dict[str, Any]:
+    """One sha256-verified, I/O-checked session per graph, with the options' thread policy.
+
+    Each conv graph runs the fastest backend / variant measured on this machine (:func:`open_chosen`);
+    ``choices``, if given, receives what was chosen.
+    """
+    from .schedule import graph_levels, thread_plan
+
+    plan = thread_plan(graph_levels(manifest), opts.threads, opts.small_graph_threads, opts.parallel)
+    sessions = {}
+    for g in manifest.graphs:
+        sessions[g.name], choice = open_chosen(manifest, g, plan[g.name], opts)
+        if choices is not None:
+            choices[g.name] = choice
+    return sessions

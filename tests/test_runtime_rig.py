@@ -443,7 +443,7 @@ def test_dbvio_run_onnx_depth_with_focal_length(model_dir, tmp_path):
     assert odo.depth_source.preset.name == "metric3d" and odo.depth_source.preset.focal_px == 500.0
     assert len(odo.trajectory[0]) == len(seq)
     odo = run_sequence(model_dir, d, threads=1, quiet=True, depth=f"onnx:{path}:metric3d")
-    assert odo.depth_source.preset.focal_px == pytest.approx(odo._remap.output.fx)
+    assert odo.depth_source.preset.focal_px == pytest.approx(odo.rig.remap.output.fx)
     assert run_main([str(model_dir), str(d), "--out", str(tmp_path / "t.txt"), "--quiet", "--depth",
                      f"onnx:{path}:metric3d", "--focal-px", "321"]) == 0
 
