@@ -45,7 +45,8 @@ def cache_key(spec: GraphSpec, providers: Sequence[str]) -> str:
 
 
 class OptimizedGraphCache:
-    """``path_for(spec, source, providers)``: the optimised graph's file, built on first use."""
+    """The optimised graphs under ``root``: :meth:`lookup` finds an intact entry (else None), :meth:`build`
+    optimises the source graph into one (``sessions.open_graph`` does lookup, then build on a miss)."""
 
     def __init__(self, root: str | Path):
         self.root = Path(root)

@@ -10,6 +10,19 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
 
 
+_NO_SHARED_DATA = (f"reference data folder {SHARED_DATA} is absent (expected ../shared/data beside the repo): "
+                   "the tests on real trajectories (EuRoC V1_02, KITTI 00) are SKIPPED")
+
+
+def pytest_report_header(config) -> str | None:
+    return None if SHARED_DATA.is_dir() else f"WARNING: {_NO_SHARED_DATA}"
+
+
+def pytest_terminal_summary(terminalreporter) -> None:
+    if not SHARED_DATA.is_dir():
+        terminalreporter.write_sep("!", _NO_SHARED_DATA, yellow=True, bold=True)
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _graph_cache(tmp_path_factory):
     """The runtime's optimised-graph cache lives in the session's tmp folder, not in ~/.cache."""
@@ -27,7 +40,7 @@ def _graph_cache(tmp_path_factory):
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
-        pytest.skip(f"reference data folder {SHARED_DATA} is absent (expected ../shared/data beside the repo)")
+        pytest.skip(_NO_SHARED_DATA)
     return SHARED_DATA
 
 
