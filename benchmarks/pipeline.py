@@ -78,7 +78,8 @@ class TimedOdometer:
     @classmethod
     def load(cls, model_dir: str | Path, threads: int | None = 2, seed: int = 0, parallel: bool = True,
              graph_cache: Any = "auto", backend: str = "onnxruntime",
-             openvino_graphs: tuple[str, ...] = (), int8_conv: str = "conv_gemm") -> "TimedOdometer":
+             openvino_graphs: tuple[str, ...] = (), int8_conv: str = "conv_gemm",
+             choices: dict[str, Any] | None = None) -> "TimedOdometer":
         """The shipped session policy (``Odometer.from_dir``'s ``load_sessions``), each session timed.
 
         ``backend="onnxruntime"`` forces every graph onto onnxruntime and the int8 convs' form
@@ -93,8 +94,8 @@ class TimedOdometer:
         opts = OdometerOptions(threads=threads, keep_trajectory=False, parallel=parallel, graph_cache=graph_cache,
                                **({} if backend in ("auto", "openvino") else
                                   {"backend": "onnxruntime", "int8_conv": int8_conv}))
-        if backend == "auto":
-            raw = load_sessions(manifest, opts)
+        if backend == "auto":  # ``choices`` receives what was chosen per graph
+            raw = load_sessions(manifest, opts, choices)
         elif backend == "onnxruntime":
             raw = load_sessions(manifest, opts)
             if openvino_graphs:

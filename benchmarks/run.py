@@ -97,9 +97,9 @@ def _soak(model_dir: Path, steps: int, threads: int, graph_cache: str | Path = "
     return json.loads(out.stdout)
 
 
-def bench_config(name: str, args: argparse.Namespace, peak_gflops: float) -> dict[str, Any]:
+def bench_config(name: str, args: argparse.Namespace, peak_gflops: float, peak_int8: Any) -> dict[str, Any]:
     """All latency/FLOP/memory figures of one config."""
-    from benchmarks import openvino_bench
+    from benchmarks import int8_targets, openvino_bench
     from benchmarks.pipeline import TimedOdometer, time_preprocessing
     from benchmarks.timing import interleaved
     from benchmarks.torch_step import step_fn
@@ -116,8 +116,11 @@ def bench_config(name: str, args: argparse.Namespace, peak_gflops: float) -> dic
     soak_first = _soak(model_dir, min(soak_steps, 20), args.soak_threads, graph_cache)
     soak = _soak(model_dir, soak_steps, args.soak_threads, graph_cache)
     soak_nocache = _soak(model_dir, min(soak_steps, 20), args.soak_threads, "none")
+    # the int8 folder as from_dir loads it by default (backend / conv form chosen here): first load, then warm
+    _soak(model_dir / "int8", 5, args.soak_threads, graph_cache)
+    soak_int8 = _soak(model_dir / "int8", min(soak_steps, 1000), args.soak_threads, graph_cache)
     if not args.keep_samples:
-        for s_ in (soak_first, soak, soak_nocache):
+        for s_ in (soak_first, soak, soak_nocache, soak_int8):
             s_.pop("samples", None)
     variants = {"ort_fp32": (model_dir, True), "ort_int8": (model_dir / "int8", True),
                 "ort_int8_qlinearconv": (model_dir / QLINEARCONV, True),
@@ -129,8 +132,19 @@ def bench_config(name: str, args: argparse.Namespace, peak_gflops: float) -> dic
     ov_odos, ov_skipped = openvino_bench.load_variants(openvino_bench.variant_folders(model_dir, QLINEARCONV),
                                                        args.threads, graph_cache)
     odos.update(ov_odos)
+    # what Odometer.from_dir picks with default options (measured per graph at first load, then cached),
+    # and the same in front of the stereo depth source
+    choices: dict[str, Any] = {}
+    odos["default_int8"] = TimedOdometer.load(model_dir / "int8", threads=args.threads, graph_cache=graph_cache,
+                                              backend="auto", choices=choices)
+    with_stereo = TimedOdometer.load(model_dir / "int8", threads=args.threads, graph_cache=graph_cache, backend="auto")
+    stereo = int8_targets.stereo_step(model.cfg.height, model.cfg.width)
+    stereo_half = int8_targets.stereo_step(model.cfg.height, model.cfg.width, rectified_scale=0.5)
     start = {k: o.start() for k, o in odos.items()}
-    fns = {"torch_eager": step_fn(model), "torch_bf16": step_fn(model, bf16=True), **{k: o.step for k, o in odos.items()}}
+    with_stereo.start()
+    fns = {"torch_eager": step_fn(model), "torch_bf16": step_fn(model, bf16=True), **{k: o.step for k, o in odos.items()},
+           "stereo_depth": stereo, "stereo_depth_half_res": stereo_half,
+           "default_int8_with_stereo": lambda: (stereo(), with_stereo.step())}
     timings = interleaved(fns, args.repeats, block=args.block)
     bd = {k: o.breakdown() for k, o in odos.items()}
     pre = {k: v.to_dict() for k, v in time_preprocessing(model_dir, repeats=args.repeats).items()}
@@ -182,6 +196,8 @@ def bench_config(name: str, args: argparse.Namespace, peak_gflops: float) -> dic
         "export_s": round(export_s, 1), "model_dir": str(model_dir),
     }
     res.update(openvino_bench.results(odos, med, bd, ov_skipped, enc))
+    res.update(int8_targets.results(med, timings, flops, peak_int8, soak_int8,
+                                    {g: c.to_dict() for g, c in choices.items()}))
     return res
 
 
@@ -193,7 +209,7 @@ def _md_table(rows: list[list[str]], head: list[str]) -> str:
 
 def render_markdown(doc: dict[str, Any]) -> str:
     """The human-readable report of ``bench.json``."""
-    from benchmarks import openvino_bench
+    from benchmarks import int8_targets, openvino_bench
 
     env, out = doc["environment"], []
     out.append(f"# dbvio benchmark ({'quick' if doc['quick'] else 'full'})\n")
@@ -250,6 +266,10 @@ def render_markdown(doc: dict[str, Any]) -> str:
                    f"({r['sequential_over_parallel_fp32']:.2f}x the parallel step), int8 "
                    f"{c['ort_int8_sequential_ms']:.1f} ms ({r['sequential_over_parallel_int8']:.2f}x)  ")
         out.append(openvino_bench.render(c))
+        out.append(int8_targets.render(c))
+        w8 = w["default_int8"]
+        out.append(f"default int8 load {w8['load_ms']:.0f} ms (includes the per-graph trials when the choice is not "
+                   f"cached), first step {w8['first_step_ms']:.1f} ms  ")
         q = c["breakdown"]["ort_int8_qlinearconv"]["graphs"]
         enc = ", ".join(f"{g} {q[g]['median_ms']:.1f} vs {i8['graphs'][g]['median_ms']:.1f}"
                         for g in ("rgb_encoder", "depth_encoder") if g in q)
@@ -300,7 +320,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from benchmarks.import_time import measure_import
-    from benchmarks.peak import measure_peak_gemm
+    from benchmarks.peak import measure_peak_gemm, measure_peak_int8_gemm
 
     torch.set_num_threads(args.threads)
     t_start = time.perf_counter()
@@ -308,7 +328,8 @@ def main(argv: list[str] | None = None) -> int:
     imports = {m: measure_import(m, repeats=1 if args.quick else 3) for m in ("dbvio_runtime", "dbvio_runtime.sessions")}
     sizes = (256, 512) if args.quick else (512, 1024, 2048)
     peak_before = measure_peak_gemm(sizes, threads=args.threads)
-    results = {c: bench_config(c, args, peak_before.peak_gflops) for c in configs}
+    peak_int8 = measure_peak_int8_gemm(sizes, threads=args.threads)
+    results = {c: bench_config(c, args, peak_before.peak_gflops, peak_int8) for c in configs}
     peak_after = measure_peak_gemm(sizes, threads=args.threads)
     training = None
     if not args.quick and not args.no_training:
@@ -317,6 +338,7 @@ def main(argv: list[str] | None = None) -> int:
         training = measure_training(threads=args.threads)
     doc = {
         "quick": args.quick, "threads": args.threads, "configs": results, "training": training,
+        "peak_int8_gemm": peak_int8.to_dict(),
         "peak_gemm": {"before": peak_before.to_dict(), "after": peak_after.to_dict(),
                       "peak_gflops": round(peak_before.peak_gflops, 1),
                       "note": "floor_ms uses the 'before' peak (measured in this run before the configs)"},

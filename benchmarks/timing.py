@@ -20,9 +20,11 @@ class Timing:
     mean_ms: float
     min_ms: float
     first_ms: float | None = None
+    p99_ms: float | None = None
 
     def to_dict(self) -> dict[str, float | int | str | None]:
         return {"name": self.name, "n": self.n, "median_ms": round(self.median_ms, 3), "p90_ms": round(self.p90_ms, 3),
+                "p99_ms": None if self.p99_ms is None else round(self.p99_ms, 3),
                 "mean_ms": round(self.mean_ms, 3), "min_ms": round(self.min_ms, 3),
                 "first_ms": None if self.first_ms is None else round(self.first_ms, 3)}
 
@@ -33,7 +35,7 @@ def summarize(name: str, times_s: list[float] | np.ndarray, first_s: float | Non
     if t.size == 0:
         raise ValueError(f"{name}: no timings")
     return Timing(name, int(t.size), float(np.median(t)), float(np.percentile(t, 90)), float(t.mean()), float(t.min()),
-                  None if first_s is None else first_s * 1e3)
+                  None if first_s is None else first_s * 1e3, float(np.percentile(t, 99)))
 
 
 def time_call(fn: Callable[[], object]) -> float:

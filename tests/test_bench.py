@@ -78,6 +78,17 @@ def test_quick_benchmark_run_writes_report(tmp_path):
     md = (out / "bench.md").read_text()
     assert "| small |" in md and "torch bf16" in md
     assert small["ort_int8_qlinearconv_ms"] > 0 and "every conv a QLinearConv" in md
+    # issue 19: what from_dir picks beside the forced variants, floors, tails, int8 memory, stereo, CPU flags
+    for key in ("default_int8_ms", "int8_floor_ms", "int8_p99_ms", "int8_peak_rss_mb", "stereo_depth_ms",
+                "default_int8_with_stereo_ms"):
+        assert np.isfinite(small[key]) and small[key] > 0, key
+    assert small["int8_p99_ms"] >= small["int8_p50_ms"]
+    assert small["default_int8_with_stereo_ms"] > small["stereo_depth_ms"]
+    assert small["fastest_int8_ms"] == min(small[k] for k in ("ort_int8_ms", "ort_int8_qlinearconv_ms",
+                                                              "openvino_int8_ms", "openvino_int8_lowered_ms",
+                                                              "openvino_int8_encoders_ms") if small.get(k))
+    assert set(small["default_int8_choices"]) == set(graphs) and "as `Odometer.from_dir` picks it" in md
+    assert doc["peak_int8_gemm"]["peak_gops"] > 0 and isinstance(doc["environment"]["cpu_flags"], list)
     if importlib.util.find_spec("openvino") is not None:  # the OpenVINO columns (same run, same inputs)
         for key in ("openvino_fp32_ms", "openvino_int8_ms"):
             assert np.isfinite(small[key]) and small[key] > 0, key
