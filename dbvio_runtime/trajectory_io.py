@@ -117,6 +117,38 @@ def _check_quat(q: list[float], path: Path, lineno: int) -> None:
         raise DataFormatError(f"quaternion norm {norm:.4g} is not 1", path, lineno)
 
 
+class RepeatedTimestampsWarning(UserWarning):
+    """Rows with a timestamp equal to the previous one were dropped (``repeated="keep_first"``).
+
+    Real SLAM outputs (ORB-SLAM keyframe trajectories) repeat timestamps; evo reads them.
+    ``dropped`` is how many rows went, ``path`` the file."""
+
+    def __init__(self, dropped: int, path: Path):
+        super().__init__(f"{path}: {dropped} row(s) repeat the previous timestamp; kept the first pose of each")
+        self.dropped = dropped
+        self.path = path
+
+
+#: what a reader does with a row whose timestamp equals the previous row's
+REPEATED_POLICIES = ("error", "keep_first")
+
+
+def _drop_repeated(times_s: NDArray, repeated: str, path: Path) -> NDArray[np.intp]:
+    """Indices of the rows to keep: all (``error``: the increase check refuses repeats), or the first of each run."""
+    if repeated not in REPEATED_POLICIES:
+        raise InputError(f"repeated must be one of {REPEATED_POLICIES}, got {repeated!r}")
+    idx = np.arange(len(times_s))
+    if repeated == "error" or len(times_s) < 2:
+        return idx
+    first = np.r_[True, np.diff(times_s) != 0.0]
+    dropped = int((~first).sum())
+    if dropped:
+        import warnings
+
+        warnings.warn(RepeatedTimestampsWarning(dropped, path), stacklevel=3)
+    return idx[first]
+
+
 def _check_increasing(times_s: NDArray, linenos: list[int], path: Path) -> None:
     bad = np.flatnonzero(np.diff(times_s) <= 0.0)
     if bad.size:
@@ -150,8 +182,12 @@ def detect_format(path: str | Path) -> TrajectoryFormat:
 # --------------------------------------------------------------------------- readers
 
 
-def read_tum(path: str | Path) -> TrajectoryData:
-    """Read a TUM file ``t x y z qx qy qz qw`` (quaternion xyzw in the file, wxyz inside)."""
+def read_tum(path: str | Path, repeated: str = "error") -> TrajectoryData:
+    """Read a TUM file ``t x y z qx qy qz qw`` (quaternion xyzw in the file, wxyz inside).
+
+    ``repeated="keep_first"`` keeps the first pose of rows that repeat a timestamp (and warns
+    :class:`RepeatedTimestampsWarning`); decreasing timestamps are refused either way.
+    """
     path = Path(path)
     rows = _rows(path, None)
     data = np.empty((len(rows), 8))
@@ -161,8 +197,10 @@ def read_tum(path: str | Path) -> TrajectoryData:
         vals = _floats(fields, path, lineno)
         _check_quat(vals[4:8], path, lineno)
         data[k] = vals
+    keep = _drop_repeated(data[:, 0], repeated, path)
+    data = data[keep]
     times_s = data[:, 0].copy()
-    _check_increasing(times_s, [r[0] for r in rows], path)
+    _check_increasing(times_s, [rows[i][0] for i in keep], path)
     rot = quat_wxyz_to_matrix(quat_xyzw_to_wxyz(data[:, 4:8]))
     return TrajectoryData(times_s, se3_from_rt(rot, data[:, 1:4]))
 
@@ -234,15 +272,19 @@ def read_trajectory(
     path: str | Path,
     fmt: TrajectoryFormat | str | None = None,
     times_path: str | Path | None = None,
+    repeated: str = "error",
 ) -> TrajectoryData:
-    """Read any supported file; ``fmt=None`` detects the format (see :func:`detect_format`)."""
+    """Read any supported file; ``fmt=None`` detects the format (see :func:`detect_format`).
+
+    ``repeated`` applies to TUM files (see :func:`read_tum`); the other formats are strict.
+    """
     fmt = detect_format(path) if fmt is None else TrajectoryFormat(fmt)
     if fmt is TrajectoryFormat.KITTI:
         return read_kitti(path, times_path)
     if times_path is not None:
         raise InputError(f"a times file is only meaningful for KITTI files, not {fmt.value}")
     if fmt is TrajectoryFormat.TUM:
-        return read_tum(path)
+        return read_tum(path, repeated)
     return read_euroc_groundtruth(path)
 
 

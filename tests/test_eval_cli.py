@@ -157,3 +157,39 @@ def test_plots_and_table(tmp_path, kitti_pair):
     assert ours[1] == f"{res.t_rel_pct:.2f}" and ours[7] == f"{(res.t_rel_pct + 2.0) / 2:.2f}"
     other = [c.strip() for c in lines[3].strip("|").split("|")]
     assert other[4] == "–" and other[7] == "–"  # missing sequence: no average
+
+
+def test_repeated_timestamps_keep_the_first_pose_as_evo_does(capsys, tmp_path):
+    """SLAM keyframe trajectories repeat timestamps: dbvio-metrics warns, keeps the first pose, counts the drops."""
+    import warnings
+
+    from dbvio_runtime.errors import DataFormatError
+    from dbvio_runtime.trajectory_io import RepeatedTimestampsWarning, read_tum
+
+    gt = read_euroc_groundtruth(DATA / "V102_groundtruth.csv")
+    keep = np.arange(0, len(gt.times_s), 20)
+    times, T = gt.times_s[keep], gt.T_world_cam[keep].copy()
+    write_tum(tmp_path / "clean.tum", times, T)
+    lines = (tmp_path / "clean.tum").read_text().splitlines()
+    # repeat rows 5 and 9 with the same timestamp and a wrong pose (the first must win)
+    bad = []
+    for i, ln in enumerate(lines):
+        bad.append(ln)
+        if i in (5, 9):
+            f = ln.split()
+            bad.append(" ".join([f[0], "99", "99", "99", *f[4:]]))
+    (tmp_path / "repeated.tum").write_text("\n".join(bad) + "\n")
+    with pytest.raises(DataFormatError, match="increase strictly"):
+        read_tum(tmp_path / "repeated.tum")  # strict by default (the runtime's own files never repeat)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        lenient = read_tum(tmp_path / "repeated.tum", repeated="keep_first")
+    assert [w.message.dropped for w in caught if isinstance(w.message, RepeatedTimestampsWarning)] == [2]
+    strict = read_tum(tmp_path / "clean.tum")
+    np.testing.assert_array_equal(lenient.times_s, strict.times_s)
+    np.testing.assert_allclose(lenient.T_world_cam, strict.T_world_cam, atol=1e-9)
+
+    obj, err = _json(capsys, ["ate", str(DATA / "V102_groundtruth.csv"), str(tmp_path / "repeated.tum"), "--json"])
+    ref, _ = _json(capsys, ["ate", str(DATA / "V102_groundtruth.csv"), str(tmp_path / "clean.tum"), "--json"])
+    assert obj["repeated_timestamps_dropped"] == {"est": 2} and "repeat the previous timestamp" in err
+    assert obj["ate_rmse_m"] == pytest.approx(ref["ate_rmse_m"], abs=1e-9) and obj["num_matched"] == keep.size

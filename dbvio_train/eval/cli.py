@@ -62,9 +62,27 @@ def _add_io_args(p: argparse.ArgumentParser) -> None:
 
 
 def _load_pair(args) -> tuple[np.ndarray, np.ndarray, dict]:
-    gt = read_trajectory(args.gt, args.gt_format or args.format, args.gt_times)
-    est = read_trajectory(args.est, args.est_format or args.format, args.est_times)
-    return _associate(gt, est, args.max_diff)
+    """Both trajectories, associated; TUM rows repeating a timestamp keep their first pose (as evo reads
+    SLAM keyframe files), with a warning on stderr and the count in the result."""
+    import warnings
+
+    from dbvio_runtime.trajectory_io import RepeatedTimestampsWarning
+
+    dropped = {}
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RepeatedTimestampsWarning)
+        gt = read_trajectory(args.gt, args.gt_format or args.format, args.gt_times, repeated="keep_first")
+        est = read_trajectory(args.est, args.est_format or args.format, args.est_times, repeated="keep_first")
+    for w in caught:
+        if isinstance(w.message, RepeatedTimestampsWarning):
+            dropped["gt" if Path(w.message.path) == Path(args.gt) else "est"] = w.message.dropped
+            print(f"warning: {w.message}", file=sys.stderr)
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    T_gt, T_est, info = _associate(gt, est, args.max_diff)
+    if dropped:
+        info["repeated_timestamps_dropped"] = dropped
+    return T_gt, T_est, info
 
 
 def _associate(gt: TrajectoryData, est: TrajectoryData, max_diff_s: float) -> tuple[np.ndarray, np.ndarray, dict]:
