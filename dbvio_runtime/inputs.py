@@ -101,7 +101,8 @@ class Rig:
         T.flags.writeable = False
         if isinstance(time_offset_s, bool) or not isinstance(time_offset_s, numbers.Real) \
                 or not np.isfinite(float(time_offset_s)) or abs(float(time_offset_s)) > 10.0:
-            raise InputError(f"time_offset_s must be a finite number of seconds (|offset| <= 10), got {time_offset_s!r}")
+            raise InputError("time_offset_s must be a finite number of seconds (|offset| <= 10), "
+                             f"got {time_offset_s!r}")
         return cls(camera, remap, T, float(time_offset_s))
 
     def to_virtual_camera(self, frame: NDArray[np.uint8], depth: object, depth_required: bool

@@ -7,20 +7,14 @@ Usage (the README's embedding example)::
         r = odo.step(frame_rgb, imu_block, timestamp=t_s)
         r.T_world_cam, r.T_prev_cur, r.R_world_cam  # 4x4, 4x4, 3x3 (aliases: pose, delta, attitude)
 
-A step reads: **validate** (:func:`dbvio_runtime.inputs.validate_step`, where the step contract --
-frame, IMU block, timestamp, depth -- is documented) -> **prepare** (``dbvio_runtime.prepare``) ->
-**run** (the graphs, :class:`~dbvio_runtime.schedule.GraphRunner`) -> **commit**: the next
-:class:`~dbvio_runtime.stream_state.OdometerState`, the odometer's only mutable field, assigned
-last.  A refused call (a :class:`~dbvio_runtime.errors.DbvioRuntimeError` subclass) therefore leaves
-the odometer exactly as it was, so the next good call gives the result it would have given anyway.
-The first frame of a stream initialises (the pose ``reset`` chose, AGE attitude from
-``reset(R_world_cam0=)`` or gravity); no inference runs on it.
-
-Every step also reports ``status`` (:class:`~dbvio_runtime.health.StepStatus` flags; thresholds in
-:class:`OdometerOptions`) and, for models with uncertainty heads, ``covariance`` and
-``pose_covariance`` (:mod:`dbvio_runtime.uncertainty`).  When to ``reset()``: after a refused step
-that skipping cannot fix (a gap over ``max_gap_s``, repeated ``ImuWindowError``), or when degraded
-steps persist; ``reset(keep_pose=True)`` restarts from the last pose and its covariance.
+A step reads: **validate** (:func:`dbvio_runtime.inputs.validate_step`; the step contract for frame,
+IMU block, timestamp and depth is documented there) -> **prepare** (:mod:`dbvio_runtime.prepare`) ->
+**run** (:class:`~dbvio_runtime.schedule.GraphRunner`) -> **commit**: the next
+:class:`~dbvio_runtime.stream_state.OdometerState`, the odometer's only mutable field, is assigned
+last, so a refused call (a :class:`~dbvio_runtime.errors.DbvioRuntimeError`) changes nothing and the
+next good call gives the result it would have given anyway.  A stream's first frame initialises
+(the origin ``reset`` chose; AGE attitude from ``reset(R_world_cam0=)`` or gravity), no inference.
+Flags (``status``), covariances and when to ``reset()``: :mod:`dbvio_runtime.health`, the README.
 
 Thread safety: an ``Odometer`` is **not** thread-safe -- use one per thread (or a lock).  Instances
 share nothing mutable, so two odometers in two threads give the same results as run alone.
@@ -29,7 +23,10 @@ share nothing mutable, so two odometers in two threads give the same results as 
 from __future__ import annotations
 
 import copy
+from collections.abc import Mapping
+from functools import partial
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -45,7 +42,7 @@ from .prepare import coverage_status, prepare_age, prepare_depth, prepare_rgb, r
 from .results import StepResult, TrajectoryData, TrajectoryFormat, TrajectoryRecorder, read_only
 from .schedule import CONV_GRAPHS, GraphRunner, graph_levels, resolve_threads
 from .selection import load_sessions
-from .stream_state import FrozenDict, OdometerState, checked_state, frozen_array, initial_state
+from .stream_state import FrozenDict, OdometerState, checked_state, frozen_array, initial_state, sealed
 from .uncertainty import propagate_pose_covariance, step_covariance
 
 #: frame intervals remembered for the FRAME_DROPPED check (their median is the nominal one)
@@ -68,7 +65,8 @@ class Odometer:
         #: how each graph runs here (backend, variant, trial timings; see dbvio_runtime.selection)
         self.graph_choices: dict[str, dict[str, Any]] = {}
         self._sessions = sessions
-        self._runner = GraphRunner(sessions, graph_levels(manifest), resolve_threads(opts.threads) if opts.parallel else 1)
+        workers = resolve_threads(opts.threads) if opts.parallel else 1
+        self._runner = GraphRunner(sessions, graph_levels(manifest), workers)
         self._buffer = ImuBuffer(manifest.imu_samples, opts.edge_tolerance_s, opts.max_imu_gap_s)
         self._model_id = manifest.raw.get("model_id") or "|".join(g.sha256 for g in manifest.graphs)
         self._recorder = TrajectoryRecorder(opts.keep_trajectory)
@@ -110,6 +108,16 @@ class Odometer:
     def R_bc(self) -> NDArray[np.float64]:
         """The rotation this odometer integrates AGE with (the real rig's, else the training rig's)."""
         return self.rig.R_bc.copy()
+
+    @property
+    def sessions(self) -> Mapping[str, Any]:
+        """The graph sessions by name (a read-only view; ``copy.deepcopy`` shares them)."""
+        return MappingProxyType(self._sessions)
+
+    @property
+    def graph_workers(self) -> int:
+        """How many graphs of one level run at once (1: one after the other; see dbvio_runtime.schedule)."""
+        return self._runner.workers
 
     @property
     def providers(self) -> dict[str, tuple[str, ...]]:
@@ -187,9 +195,9 @@ class Odometer:
         rgb = prepare_rgb(inp.frame, None, self.manifest, self.options)
         dep = prepare_depth(inp.frame, inp.depth_m, None, self.manifest, self.depth_source)
         status = imu_status(inp.imu, self.options) | rgb.status | coverage_status(dep.coverage, self.options)
-        R0 = frozen_array(inp.R_world_cam0, np.float64)
+        R0 = sealed(inp.R_world_cam0, np.float64)
         new = s.replace(initialised=True, index=0, last_time_s=inp.t_s, frame_shape=inp.frame.shape,
-                        prev_rgb=frozen_array(rgb.rgb, np.float32), prev_depth=_opt_frozen(dep.depth),
+                        prev_rgb=sealed(rgb.rgb, np.float32), prev_depth=_opt_frozen(dep.depth),
                         attitude=R0, imu_tail=self._buffer.start(inp.imu, inp.t_s), recent_intervals=())
         uncertain = bool(self.manifest.logvar_outputs)
         return new, StepResult(
@@ -206,11 +214,11 @@ class Odometer:
         interval = inp.t_s - s.last_time_s
         status = imu_status(win.rows, opts) | frame_status(interval, s.recent_intervals, opts)
         # each input is prepared in the worker of the graph that reads it (schedule.GraphRunner)
-        prepare = {"rgb_encoder": lambda: prepare_rgb(inp.frame, s.prev_rgb, m, opts),
-                   "inertial_age": lambda: prepare_age(win.window, s.attitude, self.rig.R_bc)}
+        prepare = {"rgb_encoder": partial(prepare_rgb, inp.frame, s.prev_rgb, m, opts),
+                   "inertial_age": partial(prepare_age, win.window, s.attitude, self.rig.R_bc)}
         if m.depth_required:
-            prepare["depth_encoder"] = lambda: prepare_depth(inp.frame, inp.depth_m, s.prev_depth, m,
-                                                             self.depth_source)
+            prepare["depth_encoder"] = partial(prepare_depth, inp.frame, inp.depth_m, s.prev_depth, m,
+                                               self.depth_source)
         env: dict[str, Any] = {**s.hidden, "imu": win.window[:, 1:7].astype(np.float32)[None]}
         made: dict[str, Any] = {}
         for g in [g for g in prepare if g not in self._sessions]:  # a model without that graph: up front
@@ -219,7 +227,7 @@ class Odometer:
         out = read_outputs(self._runner.run(env, prepare, made), m)
         rgb, age, dep = made["rgb_encoder"], made["inertial_age"], made.get("depth_encoder")
         T_prev_cur = se3_exp_rt(out.pose_vec)
-        T_world_cam = frozen_array(s.pose @ T_prev_cur, np.float64)
+        T_world_cam = sealed(s.pose @ T_prev_cur, np.float64)
         cov = P = None
         if out.logvar is not None:
             cov = step_covariance(out.logvar, m.variance_scale)
@@ -227,18 +235,19 @@ class Odometer:
                                           R=T_prev_cur[:3, :3])
         coverage = None if dep is None else dep.coverage
         status |= rgb.status | coverage_status(coverage, opts)
-        R_end = frozen_array(age.age.R_end, np.float64)
+        R_end = sealed(age.age.R_end, np.float64)
         new = s.replace(
-            index=s.index + 1, last_time_s=inp.t_s, prev_rgb=frozen_array(rgb.rgb, np.float32),
+            index=s.index + 1, last_time_s=inp.t_s, prev_rgb=sealed(rgb.rgb, np.float32),
             prev_depth=None if dep is None else _opt_frozen(dep.depth),
-            hidden=FrozenDict({k: frozen_array(np.ascontiguousarray(v), np.float32) for k, v in out.hidden.items()}),
+            hidden=FrozenDict({k: frozen_array(v, np.float32) for k, v in out.hidden.items()}),  # copies
             attitude=R_end, imu_tail=win.tail, pose=T_world_cam,
-            pose_covariance=s.pose_covariance if P is None else frozen_array(P, np.float64),
+            pose_covariance=s.pose_covariance if P is None else sealed(P, np.float64),
             recent_intervals=(s.recent_intervals + (interval,))[-_RECENT_INTERVALS:])
         return new, StepResult(
             index=new.index, t_s=inp.t_s, T_prev_cur=read_only(T_prev_cur), T_world_cam=T_world_cam,
             R_world_cam=R_end, rotvec=read_only(out.pose_vec[:3]), trans=read_only(out.pose_vec[3:6]),
-            covariance=None if cov is None else read_only(cov), pose_covariance=None if P is None else new.pose_covariance,
+            covariance=None if cov is None else read_only(cov),
+            pose_covariance=None if P is None else new.pose_covariance,
             status=StepStatus(status), depth_coverage=coverage)
 
     def __deepcopy__(self, memo: dict) -> Odometer:  # sessions are shared, the state is immutable
@@ -248,4 +257,5 @@ class Odometer:
 
 
 def _opt_frozen(a: NDArray[np.float32] | None) -> NDArray[np.float32] | None:
+    """A depth input as a read-only copy (a depth source may hand out a buffer it reuses)."""
     return None if a is None else frozen_array(a, np.float32)

@@ -30,7 +30,8 @@ class OdometerOptions:
     #: (see dbvio_runtime.schedule); False: one graph after the other
     parallel: bool = True
     #: let idle onnxruntime workers busy-wait after their graph (see sessions.session_options);
-    #: off by default: on 2 cores it cut the paper-size int8 step from ~165-197 ms to ~56-71 ms
+    #: off by default: on a small CPU spinning workers steal the core the next graph needs
+    #: (measured: ``benchmarks/results/README.md``)
     spin: bool = False
     #: activation memory: "shared" (one onnxruntime arena for all graphs: lowest, flat RSS),
     #: "session" (onnxruntime's default: an arena per graph) or "off" (see sessions.session_options)

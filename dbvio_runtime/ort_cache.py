@@ -2,9 +2,9 @@
 
 Why: with ``ORT_ENABLE_ALL`` onnxruntime re-runs its graph passes at every session start, and
 its NCHWc layout pass (the one that makes the conv encoders fast on x86) keeps the original
-and the re-ordered weights alive.  Measured on the paper-size model (``benchmarks/run.py``):
-the 56 MB RGB encoder costs +207 MB RSS when optimised at load, +65 MB when its optimised
-form is loaded with the passes off, at the same speed.
+and the re-ordered weights alive: loading the optimised form with the passes off costs a
+fraction of the memory at the same speed (measured by ``benchmarks/run.py``, results in
+``benchmarks/results/``).
 
 An optimised file is specific to the onnxruntime version and the CPU (the NCHWc block width
 follows the vector width), so its key holds those and the source graph's sha256.  Entries are

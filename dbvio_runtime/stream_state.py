@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 from .errors import StateError
 from .manifest import Manifest
 
-__all__ = ["FrozenDict", "OdometerState", "checked_state", "frozen_array", "initial_state"]
+__all__ = ["FrozenDict", "OdometerState", "checked_state", "frozen_array", "initial_state", "sealed"]
 
 
 def frozen_array(a: Any, dtype: type) -> NDArray:
@@ -28,6 +28,16 @@ def frozen_array(a: Any, dtype: type) -> NDArray:
     out = np.array(a, dtype=dtype)
     out.flags.writeable = False
     return out
+
+
+def sealed(a: NDArray, dtype: type) -> NDArray:
+    """A new array the caller made (a step's output) made read-only in place; copied only if it does
+    not own its memory (a view into a buffer something else may reuse)."""
+    a = np.ascontiguousarray(a, dtype=dtype)
+    if a.base is None:
+        a.flags.writeable = False
+        return a
+    return frozen_array(a, dtype)
 
 
 class FrozenDict(dict):

@@ -125,18 +125,18 @@ def test_session_thread_policy(full):
     from dbvio_runtime.odometer import CONV_GRAPHS
 
     def threads_of(odo):
-        return {n: s.session.get_session_options().intra_op_num_threads for n, s in odo._sessions.items()}
+        return {n: s.session.get_session_options().intra_op_num_threads for n, s in odo.sessions.items()}
 
     # onnxruntime's own session options are read below, so no other backend may be chosen
     odo = Odometer.from_dir(full[1], options=OdometerOptions(threads=2, backend="onnxruntime"))
     assert threads_of(odo) == {"rgb_encoder": 1, "depth_encoder": 1, "visual_fusion": 2, "inertial_raw": 1,
                                "inertial_age": 1, "branch_rot": 1, "branch_trans": 1}
-    assert odo._runner.workers == 2
+    assert odo.graph_workers == 2
     assert all(s.session.get_session_options().get_session_config_entry("session.intra_op.allow_spinning") == "0"
-               for s in odo._sessions.values())
+               for s in odo.sessions.values())
     seq = Odometer.from_dir(full[1], options=OdometerOptions(threads=2, parallel=False, backend="onnxruntime"))
-    assert threads_of(seq) == {n: (2 if n in CONV_GRAPHS else 1) for n in seq._sessions}
-    assert seq._runner.workers == 1
+    assert threads_of(seq) == {n: (2 if n in CONV_GRAPHS else 1) for n in seq.sessions}
+    assert seq.graph_workers == 1
     legacy = Odometer.from_dir(full[1], options=OdometerOptions(threads=2, small_graph_threads=None, spin=True,
                                                                 backend="onnxruntime",
                                                                 parallel=False))
@@ -152,7 +152,7 @@ def test_memory_arena_modes_agree(full):
     for mode in ("shared", "session", "off"):
         odo = Odometer.from_dir(full[1], options=OdometerOptions(threads=1, parallel=False, memory_arena=mode,
                                                                  backend="onnxruntime"))  # an onnxruntime setting
-        entry = odo._sessions["rgb_encoder"].session.get_session_options()
+        entry = odo.sessions["rgb_encoder"].session.get_session_options()
         assert entry.enable_cpu_mem_arena == (mode != "off")
         if mode == "shared":
             assert entry.get_session_config_entry("session.use_env_allocators") == "1"

@@ -232,7 +232,7 @@ def test_four_odometers_in_four_threads_match_running_alone(full, base, share_se
 
     odos = [make() for _ in streams]
     if share_sessions:
-        assert all(o._sessions is base._sessions for o in odos)
+        assert all(o.sessions[n] is g for o in odos for n, g in base.sessions.items())
     out: dict[int, list] = {}
     errors: list[BaseException] = []
     barrier = threading.Barrier(len(streams))

@@ -62,6 +62,16 @@ class _Fake:
         return {self.out: np.float32(self.value + sum(float(np.sum(v)) for v in env.values()))}
 
 
+class _Switch:
+    """A session whose implementation the test swaps."""
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    def run(self, env):
+        return self.inner.run(env)
+
+
 def test_runner_runs_a_level_concurrently_and_merges_after_it():
     a, b, c = _Fake("a", 1, 0.2), _Fake("b", 2, 0.2), _Fake("c", 3)
     runner = GraphRunner({"rgb_encoder": a, "depth_encoder": b, "visual_fusion": c},
@@ -97,13 +107,15 @@ def test_parallel_and_sequential_policies_agree(full):
 
 def test_a_failing_graph_in_a_parallel_level_leaves_the_state_untouched(full):
     stream = make_stream(6, seed=6)
-    odo = Odometer.from_dir(full[1], options=OdometerOptions(threads=2))
+    loaded = Odometer.from_dir(full[1], options=OdometerOptions(threads=2))
+    depth = _Switch(loaded.sessions["depth_encoder"])  # the public constructor takes any sessions
+    odo = Odometer(loaded.manifest, {**loaded.sessions, "depth_encoder": depth}, loaded.options)
     for i in range(3):
         odo.step(stream.frames[i], stream.blocks[i], timestamp=float(stream.frame_times_s[i]), depth=stream.depths[i],
                  R_world_cam0=R0 if i == 0 else None)
     before = odo.state()
-    real = odo._runner._sessions["depth_encoder"]
-    odo._runner._sessions["depth_encoder"] = _Fake("depth_features", 0, fail=True)
+    real = depth.inner
+    depth.inner = _Fake("depth_features", 0, fail=True)
     item = 3
     with pytest.raises(InferenceError, match="boom"):
         odo.step(stream.frames[item], stream.blocks[item], timestamp=float(stream.frame_times_s[item]),
@@ -111,7 +123,7 @@ def test_a_failing_graph_in_a_parallel_level_leaves_the_state_untouched(full):
     after = odo.state()
     assert after.index == before.index and np.array_equal(after.pose, before.pose)
     assert all(np.array_equal(after.hidden[k], before.hidden[k]) for k in before.hidden)
-    odo._runner._sessions["depth_encoder"] = real
+    depth.inner = real
     r = odo.step(stream.frames[item], stream.blocks[item], timestamp=float(stream.frame_times_s[item]),
                  depth=stream.depths[item])
     assert r.index == 3
