@@ -45,7 +45,7 @@ class StepLog:
             return [""] * 6 if m is None else [repr(float(v)) for v in np.diag(m)]
 
         cov = "" if result.depth_coverage is None else f"{result.depth_coverage:.6g}"
-        self._w.writerow([repr(float(result.timestamp)), int(result.status), status_names(result.status), cov,
+        self._w.writerow([repr(float(result.t_s)), int(result.status), status_names(result.status), cov,
                           *(repr(float(v)) for v in np.concatenate([result.rotvec, result.trans])),
                           *diag(result.covariance), *diag(result.pose_covariance)])
 

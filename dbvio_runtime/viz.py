@@ -117,13 +117,13 @@ class RerunLogger:
         """One :class:`~dbvio_runtime.odometer.StepResult` with the frame and depth it came from."""
         rr, rec = self._rr, self.rec
         rec.set_time("frame", sequence=int(result.index))
-        rec.set_time("time", duration=float(result.timestamp))
+        rec.set_time("time", duration=float(result.t_s))
         if frame is not None:
             rec.log("camera/image", rr.Image(np.asarray(frame)))
         if depth_m is not None:
             d = np.where(np.isfinite(depth_m), depth_m, 0.0).astype(np.float32)
             rec.log("camera/depth", rr.DepthImage(d, meter=1.0))
-        pose = np.asarray(result.pose, dtype=np.float64)
+        pose = np.asarray(result.T_world_cam, dtype=np.float64)
         self._positions.append(pose[:3, 3].copy())
         rec.log("world/estimate", rr.LineStrips3D([np.array(self._positions)], colors=[[230, 90, 40]]))
         rec.log("world/camera", rr.Transform3D(translation=pose[:3, 3], mat3x3=pose[:3, :3]))
