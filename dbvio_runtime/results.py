@@ -14,16 +14,15 @@ from numpy.typing import NDArray
 
 from .errors import InputError
 from .health import StepStatus
+from .stream_state import frozen_array
 from .trajectory_io import TrajectoryData, TrajectoryFormat, write_kitti, write_tum
 
 __all__ = ["StepResult", "TrajectoryData", "TrajectoryFormat", "TrajectoryRecorder", "read_only"]
 
 
 def read_only(a: NDArray) -> NDArray[np.float64]:
-    """A read-only float64 copy (what results and states hand out)."""
-    out = np.array(a, dtype=np.float64)
-    out.flags.writeable = False
-    return out
+    """A read-only float64 array nothing else can write (what results hand out)."""
+    return frozen_array(a, np.float64)
 
 
 @dataclass(frozen=True)
