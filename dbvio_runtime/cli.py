@@ -107,7 +107,8 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
                  gravity_window_s: float = GRAVITY_ALIGN_WINDOW_S, depth: str | None = None,
                  camchain: str | Path | None = None, focal_px: float | None = None, remap: bool = True,
                  match_rate: bool = True, on_step: Callable[..., None] | None = None, sequence: Any = None,
-                 kitti_raw: str | Path | None = None, stereo_scale: float = 1.0):
+                 kitti_raw: str | Path | None = None, stereo_scale: float = 1.0,
+                 kitti_clock_offset_s: float | None = None):
     """Run the model over the sequence; returns the odometer (its ``trajectory`` holds the result).
 
     The sequence's own rig (:mod:`dbvio_runtime.sequence_rig`: ``sensor.yaml`` files, or the
@@ -138,7 +139,7 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
     from .kitti_reader import KittiSequence, is_kitti_sequence
 
     if sequence is None and is_kitti_sequence(seq_dir):  # KITTI odometry sequences/XX (+ raw OXTS IMU)
-        sequence = KittiSequence(seq_dir, kitti_raw)
+        sequence = KittiSequence(seq_dir, kitti_raw, clock_offset_s=kitti_clock_offset_s)
     seq = sequence if sequence is not None else EurocSequence.open(seq_dir)
     if camchain is not None:
         rig = kalibr_rig(camchain)
@@ -276,6 +277,9 @@ def main(argv: list[str] | None = None) -> int:
                          "drive, see --kitti-raw); or give --bag")
     ap.add_argument("--kitti-raw", default=None, help="a KITTI odometry SEQUENCE_DIR (sequences/XX): the raw "
                     "recordings' folder with the OXTS IMU (default: <odometry root>/raw)")
+    ap.add_argument("--kitti-clock-offset", type=float, default=None, metavar="S",
+                    help="KITTI without <drive>_sync/image_02/timestamps.txt: raw time of the first odometry frame "
+                         "minus the drive's first OXTS stamp (s); the camera-IMU tie is never guessed")
     ap.add_argument("--bag", default=None, help="a ROS 1 (.bag) or ROS 2 (folder) bag instead of SEQUENCE_DIR "
                     "(extra [ros]: pip install 'dbvio-runtime[ros]'); calibration from --camchain")
     ap.add_argument("--image-topic", default=None, help="with --bag: sensor_msgs/Image or CompressedImage topic")
@@ -336,7 +340,8 @@ def main(argv: list[str] | None = None) -> int:
                            args.depth_preset, args.gravity_window_s, depth=args.depth, camchain=args.camchain,
                            focal_px=args.focal_px, remap=not args.no_remap, match_rate=not args.keep_rate,
                            on_step=(lambda *a: [h(*a) for h in hooks]) if hooks else None, sequence=bag,
-                           kitti_raw=args.kitti_raw, stereo_scale=args.stereo_scale)
+                           kitti_raw=args.kitti_raw, stereo_scale=args.stereo_scale,
+                           kitti_clock_offset_s=args.kitti_clock_offset)
         odo.write_trajectory(args.out, args.format)
         if args.format == "kitti":
             from .trajectory_io import write_times

@@ -165,6 +165,17 @@ def test_kitti_depth_train_eval_export_run(tmp_path, capsys):
                          str(out), "--format", "kitti", "--quiet", "--threads", "1"]) == 0
     assert not [x for x in w if "trained on" in str(x.message)]
     assert read_kitti(out).T_world_cam.shape[0] >= N - 1
+    # without the _sync drive's camera clock: refused, unless the offset is given explicitly
+    clock = next((exp / "raw").glob("*/*_drive_0018_sync/image_02/timestamps.txt"))
+    clock.rename(clock.with_name("moved.txt"))
+    assert run_main([str(model), str(seq05), "--kitti-raw", str(exp / "raw"), "--depth", "stereo", "--out",
+                     str(out), "--quiet", "--threads", "1"]) != 0
+    assert "never guessed" in capsys.readouterr().err
+    assert run_main([str(model), str(seq05), "--kitti-raw", str(exp / "raw"), "--depth", "stereo", "--out",
+                     str(tmp_path / "traj2.txt"), "--format", "kitti", "--quiet", "--threads", "1",
+                     "--kitti-clock-offset", "1.2"]) == 0  # the fixture's OXTS starts 1.2 s before frame 0
+    np.testing.assert_allclose(read_kitti(tmp_path / "traj2.txt").T_world_cam, read_kitti(out).T_world_cam, atol=1e-6)
+    clock.with_name("moved.txt").rename(clock)
     onnx = tiny_depth_onnx(tmp_path / "net.onnx")
     with pytest.warns(UserWarning, match="trained on stereo depth but runs on onnx:metric3d"):
         assert run_main([str(model), str(seq05), "--kitti-raw", str(exp / "raw"), "--depth",

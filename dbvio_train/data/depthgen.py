@@ -245,7 +245,11 @@ def run_jobs(jobs: list[DepthJob], spec: dict[str, Any], workers: int = 1, overw
             for t in tasks:
                 bar.update(_work(t))
         else:
-            with ProcessPoolExecutor(max_workers=workers) as ex:
+            import multiprocessing
+
+            # spawn, not fork: a forked child of a process whose OpenCV / OpenMP thread pools already ran
+            # can deadlock in its first parallel call (it did, under load, with torch imported)
+            with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as ex:
                 for n in ex.map(_work, tasks):
                     bar.update(n)
     finally:
