@@ -108,7 +108,7 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
                  camchain: str | Path | None = None, focal_px: float | None = None, remap: bool = True,
                  match_rate: bool = True, on_step: Callable[..., None] | None = None, sequence: Any = None,
                  kitti_raw: str | Path | None = None, stereo_scale: float = 1.0,
-                 kitti_clock_offset_s: float | None = None):
+                 kitti_clock_offset_s: float | None = None, backend: str = "auto", int8_conv: str = "auto"):
     """Run the model over the sequence; returns the odometer (its ``trajectory`` holds the result).
 
     The sequence's own rig (:mod:`dbvio_runtime.sequence_rig`: ``sensor.yaml`` files, or the
@@ -182,7 +182,8 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
 
     odo = Odometer.from_dir(model_dir, threads=threads, depth_source=depth_source, camera=camera,
                             T_body_cam=rig.T_body_cam, time_offset_s=rig.time_offset_s,
-                            options=None if match_rate else OdometerOptions(min_interval_fraction=None))
+                            options=OdometerOptions(backend=backend, int8_conv=int8_conv,
+                                                    **({} if match_rate else {"min_interval_fraction": None})))
     if depth_source is not None and depth_source.preset.canonical_focal_px is not None and focal_px is None:
         # a metric preset needs the focal length of the frames it gets: the remapped (virtual) camera's
         # when the odometer remaps, else the sequence camera's; --focal-px overrides
@@ -289,6 +290,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, help="trajectory file to write")
     ap.add_argument("--format", choices=("tum", "kitti"), default="tum")
     ap.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads per graph")
+    ap.add_argument("--backend", choices=("auto", "onnxruntime", "openvino"), default="auto",
+                    help="library of the conv graphs (auto: measured on this machine at first load, cached)")
+    ap.add_argument("--int8-conv", choices=("auto", "conv_gemm", "qlinearconv"), default="auto",
+                    help="form of an int8 model's lowered convolutions (auto: measured on this machine)")
     ap.add_argument("--depth", default=None, metavar="given|stereo|onnx:PATH[:PRESET]",
                     help="depth for DGF models: the sequence's depth0, stereo from cam0/cam1, or a monocular depth "
                          "ONNX network (presets depth_anything_v2, metric3d); default: given if the sequence has "
@@ -341,7 +346,8 @@ def main(argv: list[str] | None = None) -> int:
                            focal_px=args.focal_px, remap=not args.no_remap, match_rate=not args.keep_rate,
                            on_step=(lambda *a: [h(*a) for h in hooks]) if hooks else None, sequence=bag,
                            kitti_raw=args.kitti_raw, stereo_scale=args.stereo_scale,
-                           kitti_clock_offset_s=args.kitti_clock_offset)
+                           kitti_clock_offset_s=args.kitti_clock_offset, backend=args.backend,
+                           int8_conv=args.int8_conv)
         odo.write_trajectory(args.out, args.format)
         if args.format == "kitti":
             from .trajectory_io import write_times

@@ -109,3 +109,26 @@ def test_auto_backend_measures_openvino_too(lowered_int8, tmp_path):
                                             else odo.providers["rgb_encoder"])
     res = run_odometer(odo, make_stream(5, seed=3), np.eye(3))
     assert all(np.all(np.isfinite(r.pose)) for r in res)
+
+
+def test_dbvio_run_forces_backend_and_int8_form(lowered_int8, tmp_path):
+    """``dbvio-run --backend / --int8-conv`` reach the odometer's options (the same trajectory either form)."""
+    from dbvio_runtime.cli import main as run_main
+    from dbvio_runtime.cli import run_sequence
+    from dbvio_runtime.trajectory_io import read_tum
+    from dbvio_train.data.synthetic import make_sequence, write_euroc
+
+    m = Manifest.load(lowered_int8)
+    seq = make_sequence("car", seconds=1.0, height=m.input_height, width=m.input_width, seed=5)
+    write_euroc(seq, tmp_path / "seq")
+    trajs = {}
+    for form in ("conv_gemm", "qlinearconv"):
+        out = tmp_path / f"{form}.tum"
+        assert run_main([str(lowered_int8), str(tmp_path / "seq"), "--out", str(out), "--quiet", "--threads", "1",
+                         "--backend", "onnxruntime", "--int8-conv", form]) == 0
+        trajs[form] = read_tum(out).T_world_cam
+    assert len(trajs["conv_gemm"]) == len(seq)
+    assert np.abs(trajs["conv_gemm"] - trajs["qlinearconv"]).max() <= 1e-4
+    odo = run_sequence(lowered_int8, tmp_path / "seq", threads=1, quiet=True, backend="onnxruntime",
+                       int8_conv="qlinearconv")
+    assert odo.options.backend == "onnxruntime" and odo.graph_choices["rgb_encoder"]["variant"] == "qlinearconv"
