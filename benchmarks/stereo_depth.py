@@ -22,6 +22,20 @@ from typing import Any
 import numpy as np
 
 
+def stereo_errors(src: Any, pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[np.ndarray, float]:
+    """``(|d_stereo - d| / d over the valid pixels, valid fraction)`` against rendered depth in [1, 20] m,
+    over ``(left, right, rendered depth)`` pairs: the accuracy definition of the benchmark and the tests."""
+    errs, valid, total = [], 0, 0
+    for left, right, gt in pairs:
+        d = src(left, right)
+        m = (gt >= 1.0) & (gt <= 20.0)
+        ok = m & (d > 0)
+        errs.append(np.abs(d[ok] - gt[ok]) / gt[ok])
+        valid += int(ok.sum())
+        total += int(m.sum())
+    return np.concatenate(errs), valid / total
+
+
 def measure(height: int, width: int, baseline_m: float, frames: int, repeats: int,
             rectified_scale: float = 1.0) -> dict[str, Any]:
     from dbvio_runtime.stereo import StereoDepthSource
@@ -33,19 +47,11 @@ def measure(height: int, width: int, baseline_m: float, frames: int, repeats: in
     t0 = time.perf_counter()
     src = StereoDepthSource(cam, cam, seqs[0].T_right_left, min_depth_m=1.0, rectified_scale=rectified_scale)
     build_ms = (time.perf_counter() - t0) * 1e3
-    errs, valid, total = [], 0, 0
     pairs = []
     for s in seqs:
         for i in np.linspace(0, len(s) - 1, frames // len(seqs)).astype(int):
             pairs.append((s.load_rgb(i), s.load_right_rgb(i), s.load_depth(i)))
-    for left, right, gt in pairs:
-        d = src(left, right)
-        m = (gt >= 1.0) & (gt <= 20.0)
-        ok = m & (d > 0)
-        errs.append(np.abs(d[ok] - gt[ok]) / gt[ok])
-        valid += int(ok.sum())
-        total += int(m.sum())
-    e = np.concatenate(errs)
+    e, valid_fraction = stereo_errors(src, pairs)
     times = []
     for r in range(repeats):
         left, right, _ = pairs[r % len(pairs)]
@@ -56,7 +62,7 @@ def measure(height: int, width: int, baseline_m: float, frames: int, repeats: in
     return {"size_hw": [height, width], "rectified_scale": rectified_scale, "baseline_m": baseline_m, "num_disparities": src.num_disparities,
             "frames": len(pairs), "median_rel_err": round(float(np.median(e)), 5),
             "p90_rel_err": round(float(np.percentile(e, 90)), 5), "frac_rel_err_over_10pct": round(float((e > 0.1).mean()), 4),
-            "valid_fraction": round(valid / total, 4), "median_ms": round(float(np.median(t_ms)), 3),
+            "valid_fraction": round(valid_fraction, 4), "median_ms": round(float(np.median(t_ms)), 3),
             "p90_ms": round(float(np.percentile(t_ms, 90)), 3), "build_ms": round(build_ms, 1)}
 
 

@@ -20,16 +20,11 @@ TARGET_MEDIAN_REL = 0.05
 
 
 def stereo_accuracy(src: StereoDepthSource, pairs) -> tuple[float, float]:
-    """``(median |dd|/d over valid pixels, valid fraction)`` over rendered depth in [1, 20] m."""
-    errs, valid, total = [], 0, 0
-    for left, right, gt in pairs:
-        d = src(left, right)
-        m = (gt >= 1.0) & (gt <= 20.0)
-        ok = m & (d > 0)
-        errs.append(np.abs(d[ok] - gt[ok]) / gt[ok])
-        valid += int(ok.sum())
-        total += int(m.sum())
-    return float(np.median(np.concatenate(errs))), valid / total
+    """``(median |dd|/d over valid pixels, valid fraction)`` over rendered depth in [1, 20] m (the benchmark's definition)."""
+    from benchmarks.stereo_depth import stereo_errors
+
+    errs, valid = stereo_errors(src, pairs)
+    return float(np.median(errs)), valid
 
 
 @pytest.fixture(scope="module")

@@ -1,46 +1,11 @@
 """KITTI odometry loader with the IMU of the matching raw drive (OXTS) -> `Sequence`.
 
-Layout read (``odometry_root`` is the benchmark's ``dataset`` folder)::
-
-    odometry_root/sequences/XX/{image_2/*.png, times.txt, calib.txt}
-    odometry_root/poses/XX.txt
-    raw_root/<date>/{calib_imu_to_velo.txt, calib_velo_to_cam.txt[, calib_cam_to_cam.txt]}
-    raw_root/<date>/<date>_drive_<nnnn>_extract/oxts/{timestamps.txt, data/0000000000.txt ...}
-                                                 [image_02/timestamps.txt]
-
-``raw_root`` defaults to ``odometry_root/raw``.  Sequence XX maps to a raw drive and frame
-range through :data:`ODOMETRY_TO_RAW` (the table of the KITTI odometry devkit); sequence 03's
-drive is not in the raw release, so 03 is rejected.
-
-Choices (each one a known trap of learned-VIO code):
-
-* **Camera / poses.** ``image_2`` is the left colour camera; ``K`` is ``P2[:, :3]``.  The
-  poses (``T_world_cam``, 12 numbers a row, world = first camera) are those of rectified
-  cam0; as in the common learned-VIO setups they are used for ``image_2`` as they are (the
-  two rectified cameras share their rotation and sit ~6 cm apart along x, so the relative
-  motions differ only by that lever arm).
-* **Extrinsic.** ``T_bc = inv(R_rect_00 @ T_cam0_velo @ T_velo_imu)``: the IMU to rectified
-  cam0 (the frame of the poses).  ``R_rect_00`` comes from ``calib_cam_to_cam.txt`` and is the
-  identity when that file is absent (unrectified cam0; R_rect_00 is a < 1 degree rotation).
-* **IMU.** OXTS body-frame ``ax ay az`` (fields 11-13) and ``wx wy wz`` (fields 17-19),
-  never the earth-tangent ``af al au`` / ``wf wl wu``.  The unsynced ``_extract`` drive
-  (~100 Hz) is preferred; ``_sync`` (10 Hz) is accepted with a warning.
-* **IMU validation** (reported in ``seq.imu_report`` and by ``warnings.warn``; records are
-  placed by their timestamps, never by row count): unsorted records are sorted (warning),
-  duplicate stamps keep the first record (warning), a timestamp line without its data file
-  is a dropped record (warning), gaps > :data:`REPORT_GAP_S` (or 1.5 record intervals, for the
-  10 Hz sync stream) are reported and bridged
-  linearly, a gap > :data:`MAX_BRIDGE_GAP_S` inside the frame span or a stream that does not
-  cover the first/last frame is a :class:`DataFormatError`.  The validated stream is
-  resampled with ``np.interp`` onto a uniform ``imu_rate_hz`` grid (the last sample is put
-  exactly on the stream end if the grid misses it).
-* **Clock.** ``times_s`` are the odometry ``times.txt`` (seconds from the drive start).  The
-  IMU clock is tied to it by the raw time of the first frame, raw frame ``start``: taken from
-  ``image_02/timestamps.txt`` of the ``_sync`` drive (whose frame numbering the odometry table
-  uses), else of the ``_extract`` drive, else (warning) assumed to be the first OXTS stamp +
-  ``start`` mean frame intervals of ``times.txt``.
-* **Attitude.** The world is the first camera, not gravity aligned: AGE starts, as for every
-  source, from the gravity direction of the first IMU samples (``Sequence.initial_attitude``).
+The files are read by the runtime's reader, :func:`dbvio_runtime.kitti_reader.read_kitti_odometry`
+(``dbvio-run`` reads KITTI the same way): its docstring is the one description of the layout,
+the raw downloads needed (``<drive>_extract`` OXTS, ``<drive>_sync/image_02/timestamps.txt`` for
+the camera clock, which is never guessed, and ``<date>_calib``), the extrinsic, the IMU
+validation and the gap handling.  This module wraps what it returns into a training
+:class:`~dbvio_train.data.sequence.Sequence` (frames, depth maps, segments split at gaps).
 """
 
 from __future__ import annotations
