@@ -74,8 +74,23 @@ def openvino_available() -> bool:
     return available()
 
 
-def candidates(spec: GraphSpec, backend: str = "auto", int8_conv: str = "auto") -> list[Candidate]:
-    """Every (backend, variant) worth trying for ``spec`` under these options, in preference order."""
+def has_dynamic_int8(manifest: Manifest, spec: GraphSpec) -> bool:
+    """Whether the export gave ``spec`` dynamically quantised matrix products (the manifest's ``quantisation``)."""
+    entry = next((g for g in manifest.raw.get("graphs", []) if isinstance(g, dict) and g.get("name") == spec.name), {})
+    quantisation = entry.get("quantisation")
+    return isinstance(quantisation, dict) and "dynamic" in quantisation
+
+
+def candidates(spec: GraphSpec, backend: str = "auto", int8_conv: str = "auto",
+               dynamic_int8: bool = False) -> list[Candidate]:
+    """Every (backend, variant) worth trying for ``spec`` under these options, in preference order.
+
+    A verified rule keeps OpenVINO out of the automatic trial of graphs with dynamic int8 matrix
+    products (``dynamic_int8``): OpenVINO 2026.5 does not fuse ``DynamicQuantizeLinear`` +
+    ``MatMulInteger``, runs them as fp32 with the weights held as fp32 and was 1.5-5x slower per
+    graph, +217 MB for the paper fusion (``benchmarks/results/README.md``); building it only to
+    discard it doubled the first load's peak RSS.  ``backend="openvino"`` still forces it.
+    """
     if backend not in BACKEND_CHOICES:
         raise ManifestError(f"backend must be one of {BACKEND_CHOICES}, got {backend!r}")
     if int8_conv not in INT8_CONV_CHOICES:
@@ -83,7 +98,7 @@ def candidates(spec: GraphSpec, backend: str = "auto", int8_conv: str = "auto") 
     variants = _variant_for(spec, int8_conv)
     if backend != "auto":
         backends = [backend]
-    elif spec.name in CONV_GRAPHS and openvino_available():
+    elif spec.name in CONV_GRAPHS and not dynamic_int8 and openvino_available():
         backends = list(BACKENDS)
     else:
         backends = ["onnxruntime"]
@@ -183,7 +198,7 @@ class Choice:
 
 def open_chosen(manifest: Manifest, spec: GraphSpec, threads: int | None, opts: Any) -> tuple[Any, Choice]:
     """The fastest allowed way to run ``spec`` here: ``(session, Choice)`` (see the module docstring)."""
-    cands = candidates(spec, opts.backend, opts.int8_conv)
+    cands = candidates(spec, opts.backend, opts.int8_conv, has_dynamic_int8(manifest, spec))
     if len(cands) == 1:
         return open_candidate(manifest, spec, cands[0], threads, opts), Choice(spec.name, cands[0], {}, {}, False)
     cache_dir = opts.resolved_graph_cache()

@@ -54,6 +54,13 @@ def test_a_lowered_graph_carries_its_qlinearconv_form_as_a_verified_variant(lowe
     assert labels[:2] == ["onnxruntime", "onnxruntime:qlinearconv"]
     assert ("openvino" in labels) == openvino_available()
     assert candidates(m.graph("branch_rot")) == [Candidate("onnxruntime")]
+    # the fusion's projection is dynamic int8: OpenVINO is kept out of its automatic trial (verified rule)
+    from dbvio_runtime.selection import has_dynamic_int8
+
+    fusion = m.graph("visual_fusion")
+    assert has_dynamic_int8(m, fusion) and not has_dynamic_int8(m, rgb)
+    assert {c.backend for c in candidates(fusion, dynamic_int8=True)} == {"onnxruntime"}
+    assert candidates(fusion, "openvino", dynamic_int8=True)[0].backend == "openvino"  # forcing still works
     assert candidates(rgb, "onnxruntime", "qlinearconv") == [Candidate("onnxruntime", "qlinearconv")]
     assert candidates(rgb, "onnxruntime", "conv_gemm") == [Candidate("onnxruntime")]
 
@@ -105,6 +112,8 @@ def test_auto_backend_measures_openvino_too(lowered_int8, tmp_path):
     rgb = odo.graph_choices["rgb_encoder"]
     tried = set(rgb["timings_ms"]) | set(rgb["skipped"])
     assert {"onnxruntime", "onnxruntime:qlinearconv", "openvino", "openvino:qlinearconv"} <= tried
+    fusion = odo.graph_choices["visual_fusion"]
+    assert fusion["backend"] == "onnxruntime" and not any(k.startswith("openvino") for k in fusion["timings_ms"])
     assert odo.providers["rgb_encoder"] == (("OpenVINO CPU",) if rgb["backend"] == "openvino"
                                             else odo.providers["rgb_encoder"])
     res = run_odometer(odo, make_stream(5, seed=3), np.eye(3))
