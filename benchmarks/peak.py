@@ -77,7 +77,6 @@ def measure_peak_gemm(sizes: tuple[int, ...] = (512, 1024, 2048), repeats: int =
 
 def _int8_matmul_model(n: int):
     """``C = MatMulInteger(A uint8, B int8 7-bit)``: the u8 x s8 product every int8 graph of ours runs."""
-    import onnx
     from onnx import TensorProto, helper, numpy_helper
 
     w = np.random.default_rng(2).integers(-64, 65, size=(n, n), dtype=np.int8)

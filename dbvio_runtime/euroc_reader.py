@@ -56,6 +56,18 @@ def _increasing(t: NDArray[np.int64], lines: list[int], path: Path) -> None:
         raise DataFormatError("timestamps are not strictly increasing", path, lines[int(bad[0]) + 1])
 
 
+def _synced_files(folder: Path, t_ns: NDArray[np.int64], mismatch: str) -> tuple[Path, ...] | None:
+    """The files of an optional stream (``depth0``, ``cam1``) stamped exactly like cam0; None if absent."""
+    csv = folder / "data.csv"
+    if not csv.is_file():
+        return None
+    rows, lines = _read_csv(csv, 2)
+    ts = np.array([_ns(r[0], csv, ln) for r, ln in zip(rows, lines)], dtype=np.int64)
+    if ts.shape != t_ns.shape or np.any(ts != t_ns):
+        raise DataFormatError(mismatch, csv)
+    return tuple(folder / "data" / r[1] for r in rows)
+
+
 @dataclass(frozen=True)
 class EurocSequence:
     """Frame list, IMU stream and optional depth list of one EuRoC-layout sequence."""
@@ -92,22 +104,8 @@ class EurocSequence:
         t_imu_ns = np.array([_ns(r[0], imu_csv, ln) for r, ln in zip(irows, ilines)], dtype=np.int64)
         _increasing(t_imu_ns, ilines, imu_csv)
 
-        depth_files = None
-        depth_csv = mav / "depth0" / "data.csv"
-        if depth_csv.is_file():
-            drows, dlines = _read_csv(depth_csv, 2)
-            dt = np.array([_ns(r[0], depth_csv, ln) for r, ln in zip(drows, dlines)], dtype=np.int64)
-            if dt.shape != t.shape or np.any(dt != t):
-                raise DataFormatError("depth timestamps must equal the camera timestamps", depth_csv)
-            depth_files = tuple(mav / "depth0" / "data" / r[1] for r in drows)
-        right_files = None
-        cam1_csv = mav / "cam1" / "data.csv"
-        if cam1_csv.is_file():
-            rrows, rlines = _read_csv(cam1_csv, 2)
-            rt = np.array([_ns(r[0], cam1_csv, ln) for r, ln in zip(rrows, rlines)], dtype=np.int64)
-            if rt.shape != t.shape or np.any(rt != t):
-                raise DataFormatError("cam1 timestamps must equal cam0's (a synchronised stereo pair)", cam1_csv)
-            right_files = tuple(mav / "cam1" / "data" / r[1] for r in rrows)
+        depth_files = _synced_files(mav / "depth0", t, "depth timestamps must equal the camera timestamps")
+        right_files = _synced_files(mav / "cam1", t, "cam1 timestamps must equal cam0's (a synchronised stereo pair)")
         return cls(root, t, files, imu, depth_files, right_files)
 
     def __len__(self) -> int:

@@ -36,6 +36,18 @@ def default_cache_dir() -> Path:
     return Path(base) / "dbvio" / "ort"
 
 
+def write_json_atomic(path: Path, doc: Any) -> None:
+    """Write ``doc`` as JSON via a temp file in the same folder + rename: a reader sees the old file or the new one."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=".json", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            json.dump(doc, fh, indent=1)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
 def cache_key(spec: GraphSpec, providers: Sequence[str]) -> str:
     import onnxruntime as ort
 
@@ -85,8 +97,5 @@ class OptimizedGraphCache:
                 os.unlink(tmp)
         doc = {"graph": spec.name, "source_sha256": spec.sha256, "sha256": digest, "onnxruntime": ort.__version__,
                "cpu": cpu_signature(), "providers": list(providers)}
-        fd, tmp_meta = tempfile.mkstemp(prefix=f".{spec.name}-", suffix=".json", dir=self.root)
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(doc, fh, indent=1)
-        os.replace(tmp_meta, meta)
+        write_json_atomic(meta, doc)
         return f

@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 import time
 import warnings
 from collections.abc import Sequence
@@ -174,11 +172,11 @@ class ChoiceCache:
         return chosen if doc.get("key") == key and chosen in cands else None
 
     def store(self, spec: GraphSpec, key: str, chosen: Candidate, record: dict[str, Any]) -> None:
+        from .ort_cache import write_json_atomic
+
         self.root.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".choice-{spec.name}-", suffix=".json", dir=self.root)
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump({"key": key, "backend": chosen.backend, "variant": chosen.variant, **record}, f, indent=1)
-        os.replace(tmp, self._file(spec, key))
+        write_json_atomic(self._file(spec, key),
+                          {"key": key, "backend": chosen.backend, "variant": chosen.variant, **record})
 
 
 @dataclass(frozen=True)

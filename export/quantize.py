@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from dbvio_runtime.manifest import MANIFEST_NAME, Manifest, sha256_file
+from dbvio_runtime.manifest import Manifest, sha256_file
 from dbvio_runtime.preprocess import DepthNormalisation, preprocess_depth, preprocess_rgb
 
 QUANTISED = ("rgb_encoder", "depth_encoder", "visual_fusion")
