@@ -192,15 +192,16 @@ def _mav_specs(plan: DemoPlan, seed: int) -> list[tuple[str, dict[str, Any]]]:
     return specs
 
 
-def dataset_specs(plan: DemoPlan, seed: int = 0, world: str = "default") -> list[tuple[str, dict[str, Any]]]:
+def dataset_specs(plan: DemoPlan, seed: int = 0, world: str = "default",
+                  without: tuple[str, ...] = ()) -> list[tuple[str, dict[str, Any]]]:
     """``(split, make_sequence kwargs)`` of every demo sequence; checks the splits are disjoint.
 
     Training sequences are speed-randomised (``plan.train_speed_scales``); held-out ones keep
-    the motion as generated / recorded.  ``world``: see :mod:`dbvio_train.demo_world`.
+    the motion as generated / recorded.  ``world``, ``without``: see :mod:`dbvio_train.demo_world`.
     """
     from dbvio_train.demo_world import world_specs
 
-    return world_specs(_plan_specs(plan, seed), plan.preset, world, seed)
+    return world_specs(_plan_specs(plan, seed), plan.preset, world, seed, without)
 
 
 def _plan_specs(plan: DemoPlan, seed: int) -> list[tuple[str, dict[str, Any]]]:
@@ -240,14 +241,14 @@ def _render(plan: DemoPlan, name: str, kw: dict[str, Any], **sequence_kwargs: An
 
 
 def make_datasets(plan: DemoPlan, seed: int = 0, progress: bool = True, world: str = "default",
-                  **sequence_kwargs: Any) -> tuple[list, list]:
+                  without: tuple[str, ...] = (), **sequence_kwargs: Any) -> tuple[list, list]:
     """Training and held-out synthetic sequences (disjoint scenes, trajectories and replay windows).
 
     ``sequence_kwargs`` go to every ``make_sequence`` call (dbvio-study's depth rows pass
     ``depth_degradation``)."""
     from tqdm import tqdm
 
-    specs = dataset_specs(plan, seed, world)
+    specs = dataset_specs(plan, seed, world, without)
     train_seqs, test_seqs = [], []
     for split, kw in tqdm(specs, desc="data: render", unit="seq", disable=not progress):
         seq = _render(plan, f"{split}_{kw['preset']}_s{kw['seed']}", kw, **sequence_kwargs)
@@ -255,14 +256,15 @@ def make_datasets(plan: DemoPlan, seed: int = 0, progress: bool = True, world: s
     return train_seqs, test_seqs
 
 
-def make_ood_sequences(plan: DemoPlan, seed: int = 0, progress: bool = True) -> list:
+def make_ood_sequences(plan: DemoPlan, seed: int = 0, progress: bool = True,
+                       without: tuple[str, ...] = ()) -> list:
     """The wide world's out-of-distribution held-out set: ``plan.ood_held_out`` held-out sequences
     rendered with the ``"ood"`` imaging family, named ``ood_test_...``."""
     from tqdm import tqdm
 
     from dbvio_train.demo_world import ood_specs
 
-    specs = ood_specs(dataset_specs(plan, seed, "wide"), plan.ood_held_out)
+    specs = ood_specs(dataset_specs(plan, seed, "wide", without), plan.ood_held_out)
     return [_render(plan, f"ood_test_{kw['preset']}_s{kw['seed']}", kw)
             for kw in tqdm(specs, desc="data: render OOD", unit="seq", disable=not progress)]
 
@@ -536,7 +538,8 @@ def _report(out: Path, plan: DemoPlan, results: dict, table: str, plots: dict[st
 
 def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool = True,
              argv: list[str] | None = None, budget_s: float | None = -1.0,
-             depth_source: str = "rendered", preset: str = "car", world: str = "default") -> dict[str, Any]:
+             depth_source: str = "rendered", preset: str = "car", world: str = "default",
+             wide_without: tuple[str, ...] = ()) -> dict[str, Any]:
     """Run the whole demo into ``out``; returns the content of ``results.json``.
 
     ``preset``: ``"car"`` (KITTI-like, the default) or ``"mav"`` (EuRoC-like, see the module docstring).
@@ -548,7 +551,9 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     configured step).
 
     ``world``: ``"default"`` or ``"wide"`` (:mod:`dbvio_train.demo_world`: the wider world, its
-    monocular-like depth, and an out-of-distribution held-out set in results.json ``ood``).
+    monocular-like depth, and an out-of-distribution held-out set in results.json ``ood``);
+    ``wide_without``: wide-world components left at the default world's setting
+    (:data:`dbvio_train.demo_world.WIDE_COMPONENTS`), to find which one a failure comes from.
     """
     import torch
 
@@ -579,7 +584,8 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
         plan = replace(plan, budget_s=budget_s)
     from dbvio_train.demo_world import check_world, dataset_digest, world_settings
 
-    check_world(world)
+    wide_without = tuple(sorted(set(wide_without)))
+    check_world(world, wide_without)
     if world == "wide":
         if depth_source != "rendered":
             raise ConfigError("--world wide brings its own depth (monocular-like); the imaging chain renders no "
@@ -587,7 +593,7 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
         from dataclasses import replace
 
         plan = replace(plan, reserve_s=plan.reserve_s + plan.ood_reserve_s)
-        depth_source = "mono"
+        depth_source = "rendered" if "depth" in wide_without else "mono"
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
@@ -595,11 +601,11 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
 
     # 1. data
-    train_seqs, test_seqs = make_datasets(plan, seed, progress, world)
-    ood_seqs = make_ood_sequences(plan, seed, progress) if world == "wide" else []
+    train_seqs, test_seqs = make_datasets(plan, seed, progress, world, wide_without)
+    ood_seqs = make_ood_sequences(plan, seed, progress, wide_without) if world == "wide" else []
     for seq in test_seqs + ood_seqs:  # stereo: no depth0, so dbvio-run computes depth from cam0/cam1
         write_euroc(seq, out / "data" / seq.name, depth=plan.stereo_baseline_m is None)
-    world_info = {**world_settings(world, dataset_specs(plan, seed, world)),
+    world_info = {**world_settings(world, dataset_specs(plan, seed, world, wide_without), wide_without),
                   "dataset_digest": dataset_digest(train_seqs + test_seqs)}
     if world != "default":
         world_info["imaging_per_sequence"] = {s.name: s.imaging for s in test_seqs}

@@ -12,6 +12,7 @@ import sys
 
 from dbvio_train import demo
 from dbvio_train.demo_peers import run_peers
+from dbvio_train.demo_world import WIDE_COMPONENTS
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -25,6 +26,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="default: the first demo's world; wide: randomised appearance, sensor and imaging chain, "
                          "stops, the platform's IMU unit, monocular-like depth, plus an out-of-distribution "
                          "held-out set (transfer gap in the report)")
+    ap.add_argument("--wide-without", nargs="+", default=[], metavar="COMPONENT", choices=WIDE_COMPONENTS,
+                    help="with --world wide: leave these components as in the default world "
+                         f"({', '.join(WIDE_COMPONENTS)}), to find which one a failure of the wide world comes from")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quiet", action="store_true", help="no progress bars / table on stdout")
     ap.add_argument("--budget-s", type=float, default=-1.0,
@@ -39,7 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     budget = None if args.budget_s == 0 else args.budget_s
     demo.run_demo(args.out, quick=args.quick, seed=args.seed, progress=not args.quiet, argv=argv, budget_s=budget,
-                  depth_source=args.depth_source, preset=args.preset, world=args.world)
+                  depth_source=args.depth_source, preset=args.preset, world=args.world,
+                  wide_without=tuple(args.wide_without))
     if args.peers:
         run_peers(args.out, quick=args.quick, seed=args.seed, preset=args.preset,
                   depth_source=args.depth_source, progress=not args.quiet)

@@ -72,7 +72,9 @@ def run_peers(out: str | Path, quick: bool = False, seed: int = 0, preset: str =
     if depth_source == "stereo":
         plan = dataclasses.replace(plan, stereo_baseline_m=0.54)
     t0 = time.perf_counter()
-    train_seqs, test_seqs = demo.make_datasets(plan, seed, progress, results.get("world", {}).get("name", "default"))
+    world = results.get("world", {})
+    train_seqs, test_seqs = demo.make_datasets(plan, seed, progress, world.get("name", "default"),
+                                               tuple(world.get("without", ())))
     if [s.name for s in test_seqs] != results["held_out_sequences"]:
         raise TrainingError(f"{out}: its held-out sequences {results['held_out_sequences']} are not this plan's "
                            f"{[s.name for s in test_seqs]} (another --preset / --quick / --seed?)")

@@ -20,6 +20,10 @@ the clean world's shortcuts:
   (:data:`WIDE_DEPTH`, the study's ``mono`` row).  Stereo is not offered: the imaging chain
   renders one camera (``make_sequence`` refuses ``imaging`` with a right camera).
 
+``without`` (``dbvio-demo --world wide --wide-without depth imu``) leaves named components of the
+wide world at their default-world setting (:data:`WIDE_COMPONENTS`), so that a failure of the wide
+world can be traced to the component that causes it, one training run per component.
+
 Beside the in-distribution held-out set, ``wide`` renders an out-of-distribution one
 (:func:`ood_specs`): held-out trajectories again, with the ``"ood"`` imaging family, whose
 ranges no training sequence was drawn from; the report's transfer gap is OOD minus
@@ -38,6 +42,8 @@ from dbvio_train.data.synthetic.depth_degrade import DepthDegradation
 from dbvio_train.errors import ConfigError
 
 WORLDS = ("default", "wide")
+#: what ``without`` can leave at the default world's setting
+WIDE_COMPONENTS = ("appearance", "imaging", "depth", "imu", "stops")
 #: the wide world's depth: what a monocular metric-depth network gives (the study's ``mono`` row)
 WIDE_DEPTH = DepthDegradation(relative_scale_range=(0.8, 1.25), noise_sigma=0.10, hole_fraction=0.05,
                               hole_blob_px=2.0, max_range_m=80.0)
@@ -46,15 +52,21 @@ CAR_STOPS_EVERY = 3
 _PLATFORM_UNIT_SEED = 17  # + the demo seed: one IMU unit for the platform
 
 
-def check_world(world: str) -> None:
+def check_world(world: str, without: tuple[str, ...] = ()) -> None:
     if world not in WORLDS:
         raise ConfigError(f"world must be one of {WORLDS}, got {world!r}")
+    bad = sorted(set(without) - set(WIDE_COMPONENTS))
+    if bad:
+        raise ConfigError(f"wide-world components must be among {WIDE_COMPONENTS}, got {bad}")
+    if without and world != "wide":
+        raise ConfigError(f"'without' {tuple(without)} applies to the wide world only, not {world!r}")
 
 
 def world_specs(specs: list[tuple[str, dict[str, Any]]], preset: str, world: str,
-                seed: int = 0) -> list[tuple[str, dict[str, Any]]]:
-    """The demo's ``(split, make_sequence kwargs)`` in ``world`` (``default``: unchanged)."""
-    check_world(world)
+                seed: int = 0, without: tuple[str, ...] = ()) -> list[tuple[str, dict[str, Any]]]:
+    """The demo's ``(split, make_sequence kwargs)`` in ``world`` (``default``: unchanged), the
+    components in ``without`` left as in the default world."""
+    check_world(world, without)
     if world == "default":
         return specs
     from dbvio_train.data.synthetic import ImuErrorModel
@@ -63,11 +75,15 @@ def world_specs(specs: list[tuple[str, dict[str, Any]]], preset: str, world: str
     wide: dict[str, Any] = {"appearance": Appearance.wide(), "imaging": "train", "depth_degradation": WIDE_DEPTH}
     if preset == "car":
         wide["imu_errors"] = ImuErrorModel.oxts_rt3003().on_platform(unit_seed=seed + _PLATFORM_UNIT_SEED)
+    for component, key in (("appearance", "appearance"), ("imaging", "imaging"), ("depth", "depth_degradation"),
+                           ("imu", "imu_errors")):
+        if component in without:
+            wide.pop(key, None)
     out: list[tuple[str, dict[str, Any]]] = []
     drives = {"train": 0, "test": 0}
     for split, kw in specs:
         kw = {**kw, **wide}
-        if kw["preset"] == "car":
+        if kw["preset"] == "car" and "stops" not in without:
             if drives[split] % CAR_STOPS_EVERY == 0:
                 kw["preset"] = "car_stops"
             drives[split] += 1
@@ -84,7 +100,8 @@ def ood_specs(specs: list[tuple[str, dict[str, Any]]], n: int) -> list[dict[str,
     return [{**test[i], "imaging": "ood"} for i in pick]
 
 
-def world_settings(world: str, specs: list[tuple[str, dict[str, Any]]]) -> dict[str, Any]:
+def world_settings(world: str, specs: list[tuple[str, dict[str, Any]]],
+                   without: tuple[str, ...] = ()) -> dict[str, Any]:
     """What results.json records of the world (the per-sequence draws are in ``imaging`` / ``imu_units``)."""
     kw0 = specs[0][1]
     app = kw0.get("appearance")
@@ -96,6 +113,7 @@ def world_settings(world: str, specs: list[tuple[str, dict[str, Any]]]) -> dict[
         motion[split][kw["preset"]] = motion[split].get(kw["preset"], 0) + 1
     return {
         "name": world,
+        "without": sorted(without),
         "appearance": "default" if app is None else app.to_dict(),
         "imaging": kw0.get("imaging") or "none (pinhole training camera rendered directly)",
         "depth": "rendered (exact)" if deg is None else "mono-like (DepthDegradation)",

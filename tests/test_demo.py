@@ -143,6 +143,34 @@ def test_wide_world_specs():
         dataset_specs(FULL, world="narrow")
 
 
+@pytest.mark.parametrize("component,key", [("appearance", "appearance"), ("imaging", "imaging"),
+                                           ("depth", "depth_degradation"), ("imu", "imu_errors")])
+def test_wide_world_without_one_component(component, key):
+    """--wide-without C: C as in the default world (absent from the kwargs), everything else still wide."""
+    from dbvio_train.demo import FULL, dataset_specs
+    from dbvio_train.demo_world import world_settings
+
+    wide = dataset_specs(FULL, world="wide")
+    minus = dataset_specs(FULL, world="wide", without=(component,))
+    assert [kw["preset"] for _, kw in minus] == [kw["preset"] for _, kw in wide]
+    for (_, kw_w), (_, kw_m) in zip(wide, minus):
+        assert key in kw_w and key not in kw_m
+        assert {k: v for k, v in kw_w.items() if k != key} == kw_m
+    assert world_settings("wide", minus, (component,))["without"] == [component]
+
+
+def test_wide_world_without_stops_and_bad_components():
+    from dbvio_train.demo import FULL, dataset_specs
+
+    no_stops = dataset_specs(FULL, world="wide", without=("stops",))
+    assert {kw["preset"] for _, kw in no_stops} == {"car", "kitti_replay"}
+    assert all(kw["imaging"] == "train" for _, kw in no_stops)
+    with pytest.raises(ValueError, match="components"):
+        dataset_specs(FULL, world="wide", without=("weather",))
+    with pytest.raises(ValueError, match="wide world only"):
+        dataset_specs(FULL, world="default", without=("depth",))
+
+
 @pytest.mark.slow
 def test_quick_wide_demo_end_to_end(tmp_path):
     from dbvio_train.demo_cli import main
