@@ -201,10 +201,12 @@ def open_chosen(manifest: Manifest, spec: GraphSpec, threads: int | None, opts: 
     from .openvino_backend import OpenVinoUnsupportedGraphError
 
     feeds = trial_inputs(spec)
-    best: tuple[float, Candidate, Any] | None = None
+    best: tuple[float, Candidate] | None = None
+    last: tuple[Candidate, Any] | None = None  # the session of the last candidate timed, kept if it wins
     timings: dict[str, float] = {}
     skipped: dict[str, str] = {}
     for cand in cands:
+        last = None  # one candidate's session alive at a time: the trial's peak is its largest, not two
         try:
             session = open_candidate(manifest, spec, cand, threads, opts)
         except OpenVinoUnsupportedGraphError as e:
@@ -212,11 +214,21 @@ def open_chosen(manifest: Manifest, spec: GraphSpec, threads: int | None, opts: 
             continue
         ms = time_session(session, feeds)
         timings[cand.label] = ms
+        if cand.backend == "onnxruntime" and opts.memory_arena != "off":
+            session.run_and_shrink_arena(feeds)  # its activations leave the (shared) arena with it
         if best is None or ms < best[0]:
-            best = (ms, cand, session)
+            best = (ms, cand)
+        last = (cand, session)
         del session
     if best is None:
         raise ManifestError(f"graph {spec.name!r}: no candidate could run it ({skipped})")
+    if last is not None and last[0] == best[1]:
+        chosen_session = last[1]
+    else:  # the winner was closed while the others were timed: build it again (first load only)
+        last = None
+        release_freed_heap()
+        chosen_session = open_candidate(manifest, spec, best[1], threads, opts)
+    del last
     choice = Choice(spec.name, best[1], timings, skipped, False)
     if cache is not None:
         try:
@@ -224,7 +236,33 @@ def open_chosen(manifest: Manifest, spec: GraphSpec, threads: int | None, opts: 
         except OSError as e:
             warnings.warn(f"dbvio_runtime: cannot record the choice for {spec.name!r} in {str(cache_dir)!r} ({e}); "
                           "it will be measured again at the next load", RuntimeWarning, stacklevel=2)
-    return best[2], choice
+    return chosen_session, choice
+
+
+def release_freed_heap() -> bool:
+    """Give the C heap's free pages back to the OS (glibc ``malloc_trim(0)``); False where there is none.
+
+    Why: building sessions frees a lot in small pieces -- a graph's protobuf after its tensors
+    are made, onnxruntime's optimisation passes, the first load's trial candidates -- and glibc
+    keeps those pages mapped.  On the paper int8 model a first load (optimising every graph,
+    timing every candidate) kept ~48 MB of freed heap resident for the life of the process; a
+    warm start ~18 MB, which its first steps take again, so its peak is unchanged
+    (``benchmarks/soak.py``).  Only on glibc (musl, macOS and Windows have no ``malloc_trim``);
+    it changes no allocation in use.
+    """
+    import ctypes
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        trim = ctypes.CDLL(None).malloc_trim
+    except (OSError, AttributeError):  # not glibc
+        return False
+    trim.argtypes = [ctypes.c_size_t]
+    trim.restype = ctypes.c_int
+    trim(0)
+    return True
 
 
 def load_sessions(manifest: Manifest, opts: Any, choices: dict[str, Choice] | None = None) -> dict[str, Any]:
@@ -241,4 +279,5 @@ def load_sessions(manifest: Manifest, opts: Any, choices: dict[str, Choice] | No
         sessions[g.name], choice = open_chosen(manifest, g, plan[g.name], opts)
         if choices is not None:
             choices[g.name] = choice
+    release_freed_heap()
     return sessions

@@ -139,6 +139,23 @@ class GraphSession:
         outs = self.session.run(self.output_names, feeds)
         return dict(zip(self.output_names, outs))
 
+    def run_and_shrink_arena(self, env: Mapping[str, NDArray[np.float32]]) -> dict[str, NDArray[np.float32]]:
+        """:meth:`run`, then give the CPU arena's free regions back (onnxruntime's arena shrinkage).
+
+        For the first load's trial (:func:`dbvio_runtime.selection.open_chosen`): the shared arena
+        (:func:`_register_shared_arena`) never shrinks by itself, so the activations of every
+        onnxruntime candidate timed there -- the lowered encoders' im2col buffers the largest --
+        stayed reserved for the life of the process though the candidate was dropped (~48 MB
+        on the paper int8 model, ``benchmarks/soak.py`` at a first load).  Initializers are not
+        arena chunks and go with their session.  Needs an arena (``memory_arena`` not ``"off"``:
+        onnxruntime refuses the shrink then).
+        """
+        ort = _ort()
+        ro = ort.RunOptions()
+        ro.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
+        outs = self.session.run(self.output_names, {n: env[n] for n in self.input_names}, ro)
+        return dict(zip(self.output_names, outs))
+
 
 def _graph_name(spec: GraphSpec) -> str:
     return f"graph {spec.name!r}: {spec.file!r}"

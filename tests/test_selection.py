@@ -141,3 +141,105 @@ def test_dbvio_run_forces_backend_and_int8_form(lowered_int8, tmp_path):
     odo = run_sequence(lowered_int8, tmp_path / "seq", threads=1, quiet=True, backend="onnxruntime",
                        int8_conv="qlinearconv")
     assert odo.options.backend == "onnxruntime" and odo.graph_choices["rgb_encoder"]["variant"] == "qlinearconv"
+
+
+class _FakeSession:
+    """Stands in for a candidate's session in the trial tests: counts how many are alive at once."""
+
+    alive = 0
+    most_alive = 0
+    shrunk: list[str] = []
+
+    def __init__(self, cand):
+        self.cand = cand
+        _FakeSession.alive += 1
+        _FakeSession.most_alive = max(_FakeSession.most_alive, _FakeSession.alive)
+
+    def __del__(self):
+        _FakeSession.alive -= 1
+
+    def run_and_shrink_arena(self, feeds):
+        _FakeSession.shrunk.append(self.cand.label)
+        return {}
+
+
+def _fake_trial(monkeypatch, ms_by_label, **opts):
+    """``open_chosen`` over fake candidates timed ``ms_by_label``; returns ``(session, choice, opened)``."""
+    import weakref
+    from types import SimpleNamespace
+
+    from dbvio_runtime import selection
+
+    cands = [Candidate(*label.split(":")) if ":" in label else Candidate(label) for label in ms_by_label]
+    opened, refs = [], []
+
+    def open_candidate(manifest, spec, cand, threads, opts):
+        s = _FakeSession(cand)
+        opened.append(cand)
+        refs.append(weakref.ref(s))
+        return s
+
+    monkeypatch.setattr(selection, "candidates", lambda *a, **k: cands)
+    monkeypatch.setattr(selection, "has_dynamic_int8", lambda *a: False)
+    monkeypatch.setattr(selection, "open_candidate", open_candidate)
+    monkeypatch.setattr(selection, "trial_inputs", lambda spec: {})
+    monkeypatch.setattr(selection, "time_session", lambda s, feeds: ms_by_label[s.cand.label])
+    _FakeSession.alive = _FakeSession.most_alive = 0
+    _FakeSession.shrunk = []
+    spec = SimpleNamespace(name="rgb_encoder", sha256="0" * 64, variants=())
+    session, choice = selection.open_chosen(None, spec, 1, OdometerOptions(threads=1, graph_cache=None, **opts))
+    assert [r() for r in refs].count(None) == len(refs) - 1  # the chosen one alone survives the trial
+    return session, choice, opened
+
+
+@pytest.mark.parametrize("winner", ["onnxruntime", "openvino:qlinearconv"])
+def test_the_trial_releases_every_candidate_but_the_chosen(monkeypatch, winner):
+    ms = {"onnxruntime": 9.0, "onnxruntime:qlinearconv": 7.0, "openvino": 8.0, "openvino:qlinearconv": 6.0}
+    ms[winner] = 1.0
+    session, choice, opened = _fake_trial(monkeypatch, ms)
+    assert choice.chosen.label == winner and session.cand == choice.chosen and choice.timings_ms == ms
+    assert _FakeSession.most_alive == 1  # never two candidates' weights and activations at once
+    # the last candidate timed is kept when it wins; an earlier winner is built again once
+    trial = [Candidate(*k.split(":")) for k in ms]
+    assert opened == trial + ([] if choice.chosen == trial[-1] else [choice.chosen])
+    # every onnxruntime candidate gave its activations back to the shared arena once timed
+    assert _FakeSession.shrunk == ["onnxruntime", "onnxruntime:qlinearconv"]
+
+
+def test_the_trial_shrinks_no_arena_when_there_is_none(monkeypatch):
+    ms = {"onnxruntime": 2.0, "onnxruntime:qlinearconv": 1.0}
+    session, choice, opened = _fake_trial(monkeypatch, ms, memory_arena="off")
+    assert choice.chosen.label == "onnxruntime:qlinearconv" and opened == [Candidate(*k.split(":")) for k in ms]
+    assert _FakeSession.shrunk == []
+
+
+def test_release_freed_heap_only_where_glibc_has_malloc_trim(monkeypatch):
+    import platform
+    import sys
+
+    from dbvio_runtime.selection import release_freed_heap
+
+    assert release_freed_heap() == (sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc")
+    monkeypatch.setattr(sys, "platform", "darwin")
+    assert release_freed_heap() is False
+
+
+def test_run_and_shrink_arena_is_a_plain_run_on_the_shared_arena():
+    from onnx import TensorProto, helper
+
+    from dbvio_runtime.manifest import GraphSpec, TensorSpec
+    from dbvio_runtime.sessions import GraphSession
+
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, ["batch", 4096])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, ["batch", 4096])
+    graph = helper.make_graph([helper.make_node("Relu", ["x"], ["y"])], "g", [x], [y])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    spec = GraphSpec("g", "g.onnx", "0" * 64, 17, (TensorSpec("x", ("batch", 4096)),),
+                     (TensorSpec("y", ("batch", 4096)),))
+    session = GraphSession(spec, model.SerializeToString(), OdometerOptions(threads=1))
+    env = {"x": np.random.default_rng(0).standard_normal((64, 4096)).astype(np.float32)}
+    shrunk = session.run_and_shrink_arena(env)
+    assert list(shrunk) == ["y"] and np.array_equal(shrunk["y"], np.maximum(env["x"], 0))
+    assert np.array_equal(session.run(env)["y"], shrunk["y"])  # the session runs on after its arena shrank
+    assert np.array_equal(GraphSession(spec, model.SerializeToString(), OdometerOptions(
+        threads=1, memory_arena="session")).run_and_shrink_arena(env)["y"], shrunk["y"])
