@@ -19,7 +19,8 @@ from pathlib import Path
 
 def cross_world(model_dir: Path, demo_dir: Path, work: Path) -> dict:
     from dbvio_runtime.trajectory_io import read_tum
-    from dbvio_train.demo import _mean_or_none, run_runtime
+    from dbvio_train.demo import run_runtime
+    from dbvio_train.eval.tables import mean_or_none
     from dbvio_train.train.evaluate import evaluate_sequence
 
     res = json.loads((demo_dir / "results.json").read_text())
@@ -33,7 +34,7 @@ def cross_world(model_dir: Path, demo_dir: Path, work: Path) -> dict:
         per[name] = {k: v for k, v in evaluate_sequence(gt, est, lengths).items()
                      if k in ("t_rel_pct", "r_rel_deg_per_km", "ate_rmse_m", "ate_se3_rmse_m")}
     # the demo's own average (None where a sequence lacks the metric), so the two columns compare
-    mean = {k: _mean_or_none([v.get(k) for v in per.values()])
+    mean = {k: mean_or_none([v.get(k) for v in per.values()])
             for k in ("t_rel_pct", "r_rel_deg_per_km", "ate_rmse_m", "ate_se3_rmse_m")}
     own = {k: res["dbvio_fp32"].get(k) for k in mean}
     return {"model": str(model_dir), "demo": str(demo_dir), "demo_commit": res.get("commit"),

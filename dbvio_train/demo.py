@@ -50,6 +50,7 @@ import numpy as np
 from dbvio_runtime.geometry import se3_inverse, se3_relative, se3_to_rotvec_trans
 from dbvio_runtime.ort_cache import write_json_atomic
 from dbvio_train.errors import ConfigError, TrainingError
+from dbvio_train.eval.tables import mean_or_none
 
 REPO_CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 METHODS = ("dbvio_fp32", "dbvio_int8", "no_db", "imu_dead_reckoning")
@@ -347,11 +348,6 @@ def _dead_reckoning(seq) -> np.ndarray:
     return imu_dead_reckoning(seq.imu, seq.times_s, T_wb[0], v0, seq.T_bc)
 
 
-def _mean_or_none(vals: list[float | None]) -> float | None:
-    """Mean of the values, None if any is missing (a sequence where the metric is undefined)."""
-    return None if any(v is None for v in vals) else float(np.mean(vals))
-
-
 #: the scores a method keeps per held-out sequence in ``results.json``
 SCORE_KEYS = ("t_rel_pct", "r_rel_deg_per_km", "ate_rmse_m", "ate_se3_rmse_m", "num_segments")
 
@@ -359,10 +355,10 @@ SCORE_KEYS = ("t_rel_pct", "r_rel_deg_per_km", "ate_rmse_m", "ate_se3_rmse_m", "
 def method_entry(per: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """A method's entry in ``results.json`` from its per-sequence scores (``evaluate_sequence``):
     the means over the sequences (None where a sequence lacks the metric) and the scores per sequence."""
-    return {"t_rel_pct": _mean_or_none([v["t_rel_pct"] for v in per.values()]),
-            "r_rel_deg_per_km": _mean_or_none([v["r_rel_deg_per_km"] for v in per.values()]),
+    return {"t_rel_pct": mean_or_none([v["t_rel_pct"] for v in per.values()]),
+            "r_rel_deg_per_km": mean_or_none([v["r_rel_deg_per_km"] for v in per.values()]),
             "ate_rmse_m": float(np.mean([v["ate_rmse_m"] for v in per.values()])),
-            "ate_se3_rmse_m": _mean_or_none([v["ate_se3_rmse_m"] for v in per.values()]),
+            "ate_se3_rmse_m": mean_or_none([v["ate_se3_rmse_m"] for v in per.values()]),
             "per_sequence": {s: {k: v[k] for k in SCORE_KEYS} for s, v in per.items()}}
 
 

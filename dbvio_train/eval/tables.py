@@ -18,7 +18,7 @@ from dbvio_runtime.errors import InputError
 
 from .kitti_metric import KittiMetricResult
 
-__all__ = ["SequenceScores", "scores_from_metric", "results_table_markdown"]
+__all__ = ["SequenceScores", "scores_from_metric", "mean_or_none", "results_table_markdown"]
 
 
 @dataclass(frozen=True)
@@ -44,7 +44,9 @@ def _fmt(v: float | None, digits: int) -> str:
     return "–" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
 
 
-def _mean(vals: list[float | None]) -> float | None:
+def mean_or_none(vals: Sequence[float | None]) -> float | None:
+    """Mean of the values (the "Ave." of a metric over sequences, or of a run's metric over its
+    sequences); None if there are none or any is missing (a sequence where the metric is undefined)."""
     if not vals or any(v is None for v in vals):
         return None
     return float(np.mean(vals))
@@ -85,7 +87,7 @@ def results_table_markdown(
             cols.append([sc.t_rel_pct, sc.r_rel_deg_per_km] + ([sc.ate_m] if with_ate else [])
                         + ([sc.ate_se3_m] if with_ate_se3 else []))
         if average:
-            cols.append([_mean([c[k] for c in cols]) for k in range(len(metrics))])
+            cols.append([mean_or_none([c[k] for c in cols]) for k in range(len(metrics))])
         cells = [_fmt(v, digits[k]) for c in cols for k, v in enumerate(c)]
         lines.append("| " + " | ".join([method] + cells) + " |")
     return "\n".join(lines) + "\n"

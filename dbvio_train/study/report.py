@@ -16,16 +16,13 @@ from typing import Any
 import numpy as np
 
 from dbvio_runtime.ort_cache import write_json_atomic
+from dbvio_train.eval.tables import mean_or_none
 
 from .rows import METRICS, Row
 
 LABELS = {"t_rel_pct": "t_rel (%)", "r_rel_deg_per_km": "r_rel (°/km)", "ate_rmse_m": "ATE (m)",
           "ate_se3_rmse_m": "ATE SE(3) (m)"}
 DIGITS = {"t_rel_pct": 2, "r_rel_deg_per_km": 1, "ate_rmse_m": 2, "ate_se3_rmse_m": 2}
-
-
-def _mean_or_none(vals: list) -> float | None:
-    return None if not vals or any(v is None for v in vals) else float(np.mean(vals))
 
 
 def summarise(values: list[float | None]) -> dict[str, Any]:
@@ -48,7 +45,7 @@ def row_entry(row: Row, runs: list[dict]) -> dict[str, Any]:
         return {**entry, "skipped": skipped[0], **{m: summarise([]) for m in METRICS}, "steps": None, "wall_s": None}
     seqs = list(runs[0]["sequences"])
     for m in METRICS:
-        entry[m] = summarise([_mean_or_none([r["sequences"][s][m] for s in seqs]) for r in runs])
+        entry[m] = summarise([mean_or_none([r["sequences"][s][m] for s in seqs]) for r in runs])
     entry["per_sequence"] = {s: {m: summarise([r["sequences"][s][m] for r in runs]) for m in METRICS} for s in seqs}
     steps = runs[0].get("steps") or {}
     entry["steps"] = int(sum(steps.values())) if steps else 0
