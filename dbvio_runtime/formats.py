@@ -65,7 +65,7 @@ def split_rows(path: Path, delimiter: str | None = None, comment: str = "#") -> 
 
 def read_rows(
     path: Path, num_cols: int, delimiter: str | None = None, min_cols: bool = False, comment: str = "#",
-    dropped: list[tuple[int, str]] | None = None,
+    dropped: list[tuple[int, str]] | None = None, what: str = "",
 ) -> tuple[list[list[str]], list[int]]:
     """:func:`split_rows` with ``num_cols`` fields a row; returns (rows, 1-based line numbers).
 
@@ -73,6 +73,7 @@ def read_rows(
     ``dropped``: when given, a row with too few / too many fields (a truncated record) is skipped
     and ``(line, reason)`` appended to it instead of raising -- for streams where the caller
     splits the sequence at the hole (the training loaders), never silently.
+    ``what``: the kind of row, named in the error (``"TUM"``: ``TUM row: expected 8 fields, ...``).
     """
     rows, lines = [], []
     for fields, ln in zip(*split_rows(path, delimiter, comment)):
@@ -81,7 +82,8 @@ def read_rows(
                 dropped.append((ln, f"{len(fields)} of {num_cols} fields (truncated row)"))
                 continue
             raise DataFormatError(
-                f"expected {num_cols}{' or more' if min_cols else ''} fields, got {len(fields)} (truncated row?)",
+                f"{what + ' row: ' if what else ''}expected {num_cols}{' or more' if min_cols else ''} fields, "
+                f"got {len(fields)} (truncated row?)",
                 path,
                 ln,
             )

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import DataFormatError, InputError, NonFiniteInputError
-from .formats import check_increasing, parse_floats, parse_ns, split_rows
+from .formats import check_increasing, parse_floats, parse_ns, read_rows, split_rows
 from .geometry import (
     matrix_to_quat_wxyz,
     quat_wxyz_to_matrix,
@@ -79,17 +79,6 @@ class TrajectoryData(NamedTuple):
 
 
 # --------------------------------------------------------------------------- parsing
-
-
-def _rows(path: Path, sep: str | None, num_cols: int, what: str, min_cols: bool = False
-          ) -> tuple[list[list[str]], list[int]]:
-    """The file's rows (:func:`dbvio_runtime.formats.split_rows`), each checked to hold ``num_cols`` fields."""
-    rows, lines = split_rows(path, sep)
-    for fields, ln in zip(rows, lines):
-        if len(fields) < num_cols or (not min_cols and len(fields) != num_cols):
-            raise DataFormatError(f"{what} row needs {'at least ' if min_cols else ''}{num_cols} "
-                                  f"{'columns' if min_cols else 'numbers'}, got {len(fields)}", path, ln)
-    return [r[:num_cols] for r in rows], lines
 
 
 def _check_quats(q: NDArray[np.float64], path: Path, lines: list[int]) -> None:
@@ -163,7 +152,7 @@ def read_tum(path: str | Path, repeated: str = "error") -> TrajectoryData:
     :class:`RepeatedTimestampsWarning`); decreasing timestamps are refused either way.
     """
     path = Path(path)
-    rows, lines = _rows(path, None, 8, "TUM")
+    rows, lines = read_rows(path, 8, what="TUM")
     data = parse_floats(path, rows, lines)
     _check_quats(data[:, 4:8], path, lines)
     keep = _drop_repeated(data[:, 0], repeated, path)
@@ -180,7 +169,7 @@ def read_kitti(path: str | Path, times_path: str | Path | None = None) -> Trajec
     ``times_path`` optionally names a times file (one float a row, seconds) of the same length.
     """
     path = Path(path)
-    rows, lines = _rows(path, None, 12, "KITTI")
+    rows, lines = read_rows(path, 12, what="KITTI")
     top = parse_floats(path, rows, lines)
     top = top.reshape(-1, 3, 4)
     T = se3_from_rt(top[:, :, :3], top[:, :, 3])
@@ -197,7 +186,7 @@ def read_kitti(path: str | Path, times_path: str | Path | None = None) -> Trajec
 def read_times(path: str | Path) -> NDArray[np.float64]:
     """Read a times file (one float a row, seconds, strictly increasing) as ``(N,)`` float64."""
     path = Path(path)
-    rows, lines = _rows(path, None, 1, "times")
+    rows, lines = read_rows(path, 1, what="times")
     times_s = parse_floats(path, rows, lines)[:, 0]
     check_increasing(path, times_s, lines)
     return times_s
@@ -206,7 +195,7 @@ def read_times(path: str | Path) -> NDArray[np.float64]:
 def read_euroc_groundtruth(path: str | Path) -> TrajectoryData:
     """Read a EuRoC ground-truth csv: ``t [ns], p xyz, q wxyz, ...`` -> (times s, ``T_world_body``)."""
     path = Path(path)
-    rows, lines = _rows(path, ",", 8, "EuRoC", min_cols=True)
+    rows, lines = read_rows(path, 8, ",", min_cols=True, what="EuRoC")
     times_s = parse_ns(path, rows, lines).astype(np.float64) * 1e-9
     pq = parse_floats(path, rows, lines, start_col=1)
     _check_quats(pq[:, 3:7], path, lines)

@@ -95,7 +95,7 @@ def test_written_tum_is_readable_by_evo(tmp_path):
     "name, text, line, fragment",
     [
         ("bad.tum", "# c\n0 1 2 3 0 0 0 1\n1 1 2 x 0 0 0 1\n", 3, "non-numeric"),
-        ("short.tum", "0 1 2 3 0 0 0 1\n1 1 2 3 0 0 1\n", 2, "8 numbers"),
+        ("short.tum", "0 1 2 3 0 0 0 1\n1 1 2 3 0 0 1\n", 2, "TUM row: expected 8 fields, got 7"),
         ("quat.tum", "0 1 2 3 0 0 0 2\n", 1, "quaternion norm"),
         ("order.tum", "1 1 2 3 0 0 0 1\n0.5 1 2 3 0 0 0 1\n", 2, "increase strictly"),
         ("nan.tum", "0 1 2 nan 0 0 0 1\n", 1, "non-finite"),
@@ -112,7 +112,7 @@ def test_malformed_tum_rows_name_file_and_line(tmp_path, name, text, line, fragm
 
 def test_malformed_kitti_and_euroc(tmp_path):
     (tmp_path / "k.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 1 0 0 0 0 1\n")
-    with pytest.raises(DataFormatError, match="12 numbers") as info:
+    with pytest.raises(DataFormatError, match="KITTI row: expected 12 fields, got 11") as info:
         read_kitti(tmp_path / "k.txt")
     assert info.value.line == 2
     (tmp_path / "e.csv").write_text("#timestamp,x\n1.5,0,0,0,1,0,0,0\n")
