@@ -62,11 +62,12 @@ def render_K(cam: CameraModel) -> NDArray[np.float64]:
 # ---------------------------------------------------------------------- optics and motion
 def _reproject_maps(depth: NDArray, cam: CameraModel, T_ref_other: NDArray) -> tuple[NDArray, NDArray]:
     """Where pixel p's scene point (seen at p by camera 'other', depth from the reference frame)
-    lies in the reference image.  ``T_ref_other``: (4, 4) or one per row (H, 4, 4)."""
+    lies in the reference image.  ``T_ref_other``: (4, 4) or one per row (H, 4, 4); ``cam``: a pinhole
+    camera (the cover), its rays :meth:`~dbvio_runtime.camera.CameraModel.unproject_normalised`."""
     h, w = depth.shape
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    z = np.where(depth > 0, depth, 1e4)  # background: far away, only rotation moves it
-    X = np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z], -1)
+    z = np.where(depth > 0, depth, 1e4)[..., None]  # background: far away, only rotation moves it
+    X = np.concatenate([cam.unproject_normalised(np.stack([u, v], -1)).reshape(h, w, 2) * z, z], -1)
     T = np.asarray(T_ref_other, dtype=np.float64)
     if T.ndim == 2:
         Y = X @ T[:3, :3].T + T[:3, 3]
