@@ -108,7 +108,8 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
                  camchain: str | Path | None = None, focal_px: float | None = None, remap: bool = True,
                  match_rate: bool = True, on_step: Callable[..., None] | None = None, sequence: Any = None,
                  kitti_raw: str | Path | None = None, stereo_scale: float = 1.0,
-                 kitti_clock_offset_s: float | None = None, backend: str = "auto", int8_conv: str = "auto"):
+                 kitti_clock_offset_s: float | None = None, backend: str = "auto", int8_conv: str = "auto",
+                 zero_velocity: bool = True):
     """Run the model over the sequence; returns the odometer (its ``trajectory`` holds the result).
 
     The sequence's own rig (:mod:`dbvio_runtime.sequence_rig`: ``sensor.yaml`` files, or the
@@ -120,6 +121,7 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
     run every n-th frame of a camera n times faster than the training rate (the IMU of the
     frames in between is carried on), or refuse a rate that cannot be matched.  ``on_step(odo,
     result, frame, depth_m)`` is called after every accepted frame (the step log, the viewer).
+    ``zero_velocity``: hold the pose while the platform stands still (:mod:`dbvio_runtime.zero_velocity`).
     """
     from .euroc_reader import EurocSequence
     from .imu import initial_camera_attitude
@@ -136,7 +138,7 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
     from .sequence_rig import SequenceRig
 
     # one session policy for the model's graphs and a depth network
-    opts = OdometerOptions(threads=threads, backend=backend, int8_conv=int8_conv,
+    opts = OdometerOptions(threads=threads, backend=backend, int8_conv=int8_conv, zero_velocity=zero_velocity,
                            **({} if match_rate else {"min_interval_fraction": None}))
 
     # ``sequence``: an opened source with EurocSequence's interface (a BagSequence); it carries
@@ -321,6 +323,9 @@ def main(argv: list[str] | None = None) -> int:
                     "(no display needed; open it later with `rerun FILE.rrd`)")
     ap.add_argument("--rerun-url", default=None, help="gRPC address of a running viewer for --rerun "
                     "(default: rerun's, rerun+http://127.0.0.1:9876/proxy)")
+    ap.add_argument("--no-zero-velocity", action="store_true",
+                    help="never hold the pose while the platform stands still (dbvio_runtime.zero_velocity): "
+                         "every step's motion is the network's")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     if (args.bag is None) == (args.sequence_dir is None):
@@ -348,7 +353,7 @@ def main(argv: list[str] | None = None) -> int:
                            on_step=(lambda *a: [h(*a) for h in hooks]) if hooks else None, sequence=bag,
                            kitti_raw=args.kitti_raw, stereo_scale=args.stereo_scale,
                            kitti_clock_offset_s=args.kitti_clock_offset, backend=args.backend,
-                           int8_conv=args.int8_conv)
+                           int8_conv=args.int8_conv, zero_velocity=not args.no_zero_velocity)
         odo.write_trajectory(args.out, args.format)
         if args.format == "kitti":
             from .trajectory_io import write_times

@@ -12,6 +12,8 @@ What to do with a flag (the README says the same):
   interval than training did; expect a larger error, keep going.
 * ``IMU_SATURATED``: the inertial input is clipped, the step's motion is under-estimated;
   trust it less (inflate the covariance) and ``reset(keep_pose=True)`` if it persists.
+* ``ZERO_VELOCITY``: not a problem -- the IMU and the image agreed that the platform stood still,
+  and the step's motion was set to zero instead of the network's (``OdometerOptions.zero_velocity``).
 * ``UNDEREXPOSED`` / ``OVEREXPOSED`` / ``TEXTURELESS`` / ``LOW_DEPTH_COVERAGE``: the visual input
   carries little information; the pose rests on the IMU.  After several such steps in a row,
   or after a step was refused (``DbvioRuntimeError``), call ``reset(keep_pose=True)``: the
@@ -47,6 +49,9 @@ class StepStatus(enum.IntFlag):
     UNDEREXPOSED = enum.auto()  #: too many near-black pixels
     OVEREXPOSED = enum.auto()  #: too many near-white pixels
     TEXTURELESS = enum.auto()  #: mean absolute image gradient below ``min_texture``
+    #: the platform stood still (IMU at rest and the image static, :mod:`dbvio_runtime.zero_velocity`):
+    #: the step's motion was set to zero
+    ZERO_VELOCITY = enum.auto()
 
 
 def _stride(h: int, w: int) -> int:

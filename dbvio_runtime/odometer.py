@@ -45,6 +45,7 @@ from .schedule import CONV_GRAPHS, GraphRunner, graph_levels, resolve_threads
 from .selection import load_sessions
 from .stream_state import FrozenDict, OdometerState, checked_state, frozen_array, initial_state, sealed
 from .uncertainty import propagate_pose_covariance, step_covariance
+from .zero_velocity import is_still
 
 #: frame intervals remembered for the FRAME_DROPPED check (their median is the nominal one)
 _RECENT_INTERVALS = 15
@@ -227,10 +228,16 @@ class Odometer:
             env.update(made[g].feeds)
         out = read_outputs(self._runner.run(env, prepare, made), m)
         rgb, age, dep = made["rgb_encoder"], made["inertial_age"], made.get("depth_encoder")
-        T_prev_cur = se3_exp_rt(out.pose_vec)
+        still = is_still(win.rows, s.prev_rgb, rgb.rgb, opts)
+        pose_vec = np.zeros(6) if still else out.pose_vec  # standing still: the motion is zero, not the network's
+        T_prev_cur = se3_exp_rt(pose_vec)
         T_world_cam = sealed(s.pose @ T_prev_cur, np.float64)
         cov = P = None
-        if out.logvar is not None:
+        if still:
+            status |= StepStatus.ZERO_VELOCITY
+            if out.logvar is not None:  # a known zero motion: the pose's uncertainty does not grow
+                cov, P = np.zeros((6, 6)), s.pose_covariance
+        elif out.logvar is not None:
             cov = step_covariance(out.logvar, m.variance_scale)
             P = propagate_pose_covariance(s.pose_covariance, out.pose_vec[:3], out.pose_vec[3:6], cov,
                                           R=T_prev_cur[:3, :3])
@@ -246,7 +253,7 @@ class Odometer:
             recent_intervals=(s.recent_intervals + (interval,))[-_RECENT_INTERVALS:])
         return new, StepResult(
             index=new.index, t_s=inp.t_s, T_prev_cur=read_only(T_prev_cur), T_world_cam=T_world_cam,
-            R_world_cam=R_end, rotvec=read_only(out.pose_vec[:3]), trans=read_only(out.pose_vec[3:6]),
+            R_world_cam=R_end, rotvec=read_only(pose_vec[:3]), trans=read_only(pose_vec[3:6]),
             covariance=None if cov is None else read_only(cov),
             pose_covariance=None if P is None else new.pose_covariance,
             status=StepStatus(status), depth_coverage=coverage)

@@ -100,6 +100,17 @@ class OdometerOptions:
     #: TEXTURELESS: mean absolute difference of neighbouring grey values (network-size frame,
     #: sub-sampled to <= 4096 pixels) below this many grey levels
     min_texture: float = 1.0
+    # ---- standing still (dbvio_runtime.zero_velocity): the step's motion is zero when all three agree
+    #: detect standing still and hold the pose (a zero-velocity update; StepStatus.ZERO_VELOCITY)
+    zero_velocity: bool = True
+    #: ... the mean gyro norm over the frame interval is below this (rad/s) ...
+    zupt_max_gyro_rad_s: float = 0.02
+    #: ... the mean specific force's norm is within this of gravity (m/s^2; an IMU with a larger
+    #: accelerometer bias or scale error never passes: raise it to the unit's datasheet figure) ...
+    zupt_max_acc_deviation_m_s2: float = 0.05
+    #: ... and the 90th percentile of tracked corners' displacement is below this (px at the
+    #: network's input size)
+    zupt_max_disparity_px: float = 0.3
 
     def resolved_graph_cache(self) -> Path | None:
         if self.graph_cache is None:
@@ -133,6 +144,12 @@ class OdometerOptions:
         tol = self.edge_tolerance_s
         if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not (0 <= tol < float("inf")):
             raise InputError(f"OdometerOptions.edge_tolerance_s must be >= 0, got {tol!r}")
+        if not isinstance(self.zero_velocity, bool):
+            raise InputError(f"OdometerOptions.zero_velocity must be a bool, got {self.zero_velocity!r}")
+        for name in ("zupt_max_gyro_rad_s", "zupt_max_acc_deviation_m_s2", "zupt_max_disparity_px"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v < float("inf")):
+                raise InputError(f"OdometerOptions.{name} must be a positive finite number, got {v!r}")
         for name in ("imu_gap_factor", "gyro_saturation_rad_s", "acc_saturation_m_s2", "frame_drop_factor",
                      "min_texture", "dark_level", "bright_level", "min_depth_coverage", "max_dark_fraction",
                      "max_bright_fraction"):

@@ -115,6 +115,10 @@ class DemoPlan:
     ood_held_out: int = 2
     #: ``--world wide``: extra ``reserve_s`` for running DB-VIO fp32 on the OOD set after training
     ood_reserve_s: float = 40.0
+    #: held-out sequences of the preset's stopping motion, scored with and without the runtime's
+    #: zero-velocity detector (:mod:`dbvio_train.demo_static`), and the ``reserve_s`` they add
+    static_held_out: int = 1
+    static_reserve_s: float = 20.0
 
 
 FULL = DemoPlan("demo.toml", 64, 128, train_car=7, train_replay=7, train_seconds=30.0, test_car=2, test_replay=2,
@@ -286,10 +290,12 @@ def _calibration(train_seqs: list, cfg, n_pairs: int) -> list[tuple[np.ndarray, 
     return out
 
 
-def run_runtime(model_dir: Path, seq_dir: Path, out_tum: Path, steps_csv: Path | None = None) -> None:
+def run_runtime(model_dir: Path, seq_dir: Path, out_tum: Path, steps_csv: Path | None = None,
+                zero_velocity: bool = True) -> None:
     """``dbvio-run`` in a subprocess that cannot import torch or the training code (``steps_csv``:
-    also its per-step log, ``--steps-out``)."""
-    extra = [] if steps_csv is None else ["--steps-out", str(steps_csv)]
+    also its per-step log, ``--steps-out``; ``zero_velocity=False``: ``--no-zero-velocity``)."""
+    extra = ([] if steps_csv is None else ["--steps-out", str(steps_csv)]) + ([] if zero_velocity else
+                                                                             ["--no-zero-velocity"])
     code = TORCH_FREE_GUARD + (
         "from dbvio_runtime.cli import main\n"
         f"sys.exit(main([{str(model_dir)!r}, {str(seq_dir)!r}, '--out', {str(out_tum)!r}, '--quiet', *{extra!r}]))\n"
@@ -322,16 +328,23 @@ def _uncertainty_results(out: Path, per_seq: dict[str, tuple[np.ndarray, np.ndar
     from dbvio_train.eval.consistency import summary
     from dbvio_train.eval.plots import plot_sigma_vs_error
 
+    from dbvio_runtime.health import StepStatus
+
     err = np.concatenate([v[0] for v in per_seq.values()])
     var = np.concatenate([v[1] for v in per_seq.values()])
     status = np.concatenate([v[2] for v in per_seq.values()])
-    res = summary(err, var)
+    # a zero-velocity step's motion and variance are the detector's (zero), not the network's: not in the
+    # NEES (status has the stream's first frame too, err / var start at the second)
+    net_of = {name: (st[-len(e):] & int(StepStatus.ZERO_VELOCITY)) == 0 for name, (e, _, st) in per_seq.items()}
+    net = np.concatenate(list(net_of.values()))
+    res = summary(err[net], var[net])
+    res["zero_velocity_steps"] = int((~net).sum())
     scale = (calibration["rot"], calibration["trans"]) if calibration else (1.0, 1.0)
     # the variances were multiplied by the scale, so the uncalibrated NEES is the calibrated one times it
     res["nees_rot_uncalibrated"], res["nees_trans_uncalibrated"] = res["nees_rot"] * scale[0], res["nees_trans"] * scale[1]
     res["variance_scale"] = {"rot": scale[0], "trans": scale[1]}
     res["calibration"] = calibration
-    res["per_sequence"] = {name: summary(e, v) for name, (e, v, _) in per_seq.items()}
+    res["per_sequence"] = {name: summary(e[net_of[name]], v[net_of[name]]) for name, (e, v, _) in per_seq.items()}
     plot = plot_sigma_vs_error(out / "plots" / "uncertainty_sigma_vs_error.png", np.sqrt(var), err,
                                title="DB-VIO fp32, held-out steps: predicted sigma vs actual error")
     res["plot"] = str(plot.relative_to(out))
@@ -453,6 +466,24 @@ def _static_report(results: dict) -> list[str]:
         lines.append(f"| {label} | {v['static_s']:.1f} | {v['num_segments']} | {f(v['speed_median_m_s'])} | "
                      f"{f(v['speed_p95_m_s'])} | {f(v['path_m'])} |")
     lines.append("")
+    sc = results.get("static_check")
+    if sc:
+        d = sc["detector"]
+        lines += [f"Standing-still check ({', '.join(sc['sequences'])}: the preset's stopping motion, held out), "
+                  "DB-VIO fp32 with the runtime's zero-velocity detector (as shipped) and without it:", "",
+                  "| run | static s | speed median (m/s) | p95 (m/s) | path (m) | t_rel (%) | ATE (m) |",
+                  "|---|---:|---:|---:|---:|---:|---:|"]
+        for key, label in (("with_zero_velocity", "with zero-velocity detection"),
+                           ("network_only", "network only (`--no-zero-velocity`)"),
+                           ("imu_dead_reckoning_restarted", "IMU dead reckoning (restarted)")):
+            v = sc[key]["static"]
+            lines.append(f"| {label} | {v['static_s']:.1f} | {f(v['speed_median_m_s'])} | {f(v['speed_p95_m_s'])} | "
+                         f"{f(v['path_m'])} | {f(sc[key].get('t_rel_pct'), 2)} | {f(sc[key].get('ate_rmse_m'), 2)} |")
+        lines += ["", f"Detector against the ground truth: {d['flagged_intervals']} intervals flagged, "
+                  f"{f(d['caught_fraction'], 2)} of the {d['still_intervals']} still ones caught, "
+                  f"{d['false_flag_intervals']} flagged while moving ({d['true_motion_zeroed_m']:.2f} m of true motion "
+                  f"zeroed, fastest {f(d['fastest_false_flag_m_s'], 2)} m/s). Target met: "
+                  f"{'n/a' if sc['meets_target'] is None else ('yes' if sc['meets_target'] else 'NO')}.", ""]
     if "targets" in results:
         lines += ["Targets (DB-VIO fp32, held-out averages): " + ", ".join(
             f"{k} {'yes' if v else ('n/a' if v is None else 'NO')}" for k, v in results["targets"].items()
@@ -590,6 +621,10 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
 
         plan = replace(plan, reserve_s=plan.reserve_s + plan.ood_reserve_s)
         depth_source = "rendered" if "depth" in wide_without else "mono"
+    if plan.static_held_out:
+        from dataclasses import replace
+
+        plan = replace(plan, reserve_s=plan.reserve_s + plan.static_reserve_s)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
@@ -599,7 +634,8 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     # 1. data
     train_seqs, test_seqs = make_datasets(plan, seed, progress, world, wide_without)
     ood_seqs = make_ood_sequences(plan, seed, progress, wide_without) if world == "wide" else []
-    for seq in test_seqs + ood_seqs:  # stereo: no depth0, so dbvio-run computes depth from cam0/cam1
+    static_seqs = make_static_sequences(plan, seed, progress, world, wide_without)
+    for seq in test_seqs + ood_seqs + static_seqs:  # stereo: no depth0, so dbvio-run computes depth from cam0/cam1
         write_euroc(seq, out / "data" / seq.name, depth=plan.stereo_baseline_m is None)
     world_info = {**world_settings(world, dataset_specs(plan, seed, world, wide_without), wide_without),
                   "dataset_digest": dataset_digest(train_seqs + test_seqs)}
@@ -700,6 +736,10 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     ood = _ood_eval(out, plan, ood_seqs, scores["dbvio_fp32"]) if ood_seqs else None
     if ood_seqs:
         timings["ood_eval"] = time.perf_counter() - t
+    t = time.perf_counter()
+    static_check = _static_check(out, plan, static_seqs) if static_seqs else None
+    if static_seqs:
+        timings["static_check"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
 
     # 6. report
@@ -719,6 +759,8 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
         results[m] = method_entry(per)
     if ood is not None:
         results["ood"] = ood
+    if static_check is not None:
+        results["static_check"] = static_check
     if plan.preset == "mav":
         results["targets"] = _mav_targets(results)
     if unc_steps:
@@ -731,6 +773,65 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
         print(table)
         print(f"results: {out / 'results.json'}  report: {out / 'report.md'}  ({timings['total']:.0f} s)")
     return results
+
+
+def make_static_sequences(plan: DemoPlan, seed: int = 0, progress: bool = True, world: str = "default",
+                          without: tuple[str, ...] = ()) -> list:
+    """The standing-still check's held-out sequences (:mod:`dbvio_train.demo_static`), in ``world``,
+    named ``static_test_...``."""
+    from tqdm import tqdm
+
+    from dbvio_train.demo_static import static_check_specs
+    from dbvio_train.demo_world import world_specs
+
+    specs = world_specs([("test", kw) for kw in static_check_specs(plan.preset, plan.static_held_out,
+                                                                   plan.test_seconds, seed)],
+                        plan.preset, world, seed, without)
+    return [_render(plan, f"static_test_{kw['preset']}_s{kw['seed']}", kw)
+            for _, kw in tqdm(specs, desc="data: render static check", unit="seq", disable=not progress)]
+
+
+def _static_check(out: Path, plan: DemoPlan, seqs: list) -> dict[str, Any]:
+    """DB-VIO fp32 (runtime) on the static-check sequences with the zero-velocity detector (as
+    shipped) and without it (the network alone), dead reckoning restarted at each static segment,
+    and the detector's flags against the ground truth."""
+    from dbvio_runtime.trajectory_io import read_tum
+    from dbvio_train.demo_static import detector_quality, pooled_quality, zero_velocity_flags
+    from dbvio_train.eval.static import (TARGET_MEDIAN_SPEED_M_S, combine_static_motion,
+                                         dead_reckoning_static_motion, static_motion)
+    from dbvio_train.train.evaluate import evaluate_sequence
+
+    runs = {"with_zero_velocity": True, "network_only": False}
+    scores: dict[str, dict[str, Any]] = {k: {} for k in runs}
+    static: dict[str, dict[str, Any]] = {k: {} for k in (*runs, "imu_dead_reckoning_restarted")}
+    quality = {}
+    for seq in seqs:
+        T_gt = seq.T_world_cam
+        for key, zv in runs.items():
+            tum = out / "trajectories" / f"dbvio_fp32_{key}" / f"{seq.name}.runtime.tum.txt"
+            tum.parent.mkdir(parents=True, exist_ok=True)
+            steps = tum.with_suffix("").with_suffix(".steps.csv")
+            run_runtime(out / "model", out / "data" / seq.name, tum, steps, zero_velocity=zv)
+            T = T_gt[0] @ read_tum(tum).T_world_cam
+            _write_trajectories(tum.parent, seq.name, seq.times_s, T)
+            v = evaluate_sequence(T_gt, T, plan.lengths_m)
+            scores[key][seq.name] = {k: v[k] for k in SCORE_KEYS}
+            static[key][seq.name] = static_motion(seq.times_s, T, T_gt)
+            if zv:
+                quality[seq.name] = detector_quality(seq.times_s, T_gt, zero_velocity_flags(steps))
+        static["imu_dead_reckoning_restarted"][seq.name] = dead_reckoning_static_motion(
+            seq.imu, seq.times_s, T_gt, seq.T_bc, v_world_body_m_s=seq.trajectory.velocity_m_s(seq.times_s))
+    res: dict[str, Any] = {"sequences": [s.name for s in seqs], "target_median_m_s": TARGET_MEDIAN_SPEED_M_S}
+    for key, per in static.items():
+        res[key] = {"static": {**combine_static_motion(list(per.values())).summary(),
+                               "per_sequence": {s: v.summary() for s, v in per.items()}}}
+        if key in scores:
+            res[key].update(method_entry(scores[key]))
+    res["detector"] = {**pooled_quality(quality), "per_sequence": quality}
+    med = res["with_zero_velocity"]["static"]["speed_median_m_s"]
+    dr = res["imu_dead_reckoning_restarted"]["static"]["speed_median_m_s"]
+    res["meets_target"] = None if med is None else bool(med <= TARGET_MEDIAN_SPEED_M_S and (dr is None or med <= dr))
+    return res
 
 
 def _ood_eval(out: Path, plan: DemoPlan, ood_seqs: list, in_dist: dict[str, dict[str, Any]]) -> dict[str, Any]:

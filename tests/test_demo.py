@@ -48,13 +48,26 @@ def test_quick_demo_end_to_end(tmp_path):
     unc = results["uncertainty"]
     from dbvio_runtime.trajectory_io import read_tum
 
-    assert unc["steps"] == sum(len(read_tum(out / "trajectories" / "ground_truth" / f"{s}.tum.txt").times_s) - 1
-                               for s in results["held_out_sequences"])
+    # every held-out step is in the NEES but those the zero-velocity detector replaced (no network variance)
+    assert unc["steps"] + unc["zero_velocity_steps"] == sum(
+        len(read_tum(out / "trajectories" / "ground_truth" / f"{s}.tum.txt").times_s) - 1
+        for s in results["held_out_sequences"])
     scale = (unc["variance_scale"]["rot"], unc["variance_scale"]["trans"])
     for d in ("model", "model/int8"):
         assert Odometer.from_dir(out / d).manifest.variance_scale == scale
     assert "## Uncertainty (DB-VIO fp32)" in report and unc["plot"] in report
     assert (out / unc["plot"]).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # issue 17: the standing-still check -- a held-out drive that starts at rest, with and without the detector
+    sc = results["static_check"]
+    assert sc["sequences"] == ["static_test_car_stops_s3001"]
+    for key in ("with_zero_velocity", "network_only", "imu_dead_reckoning_restarted"):
+        assert sc[key]["static"]["static_s"] > 0, key
+    assert math.isfinite(sc["with_zero_velocity"]["t_rel_pct"]) and math.isfinite(sc["network_only"]["t_rel_pct"])
+    det = sc["detector"]
+    assert det["still_intervals"] > 0 and 0 <= det["false_flag_intervals"] <= det["flagged_intervals"]
+    # held still: wherever the detector fired, the shipped run did not move; the network alone did
+    assert sc["with_zero_velocity"]["static"]["path_m"] < sc["network_only"]["static"]["path_m"]
+    assert "Standing-still check" in report
 
 
 def test_mav_plan_keeps_v1_02_windows_apart_and_draws_an_imu_unit():

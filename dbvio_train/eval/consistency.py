@@ -52,7 +52,8 @@ def run_in_process(model_dir: str | Path, sequence: Any, threads: int | None = 1
     """
     from dbvio_runtime import Odometer, OdometerOptions
 
-    odo = Odometer.from_dir(model_dir, options=OdometerOptions(threads=threads))
+    # the network's own outputs and variances: a zero-velocity step replaces both (zero motion, zero variance)
+    odo = Odometer.from_dir(model_dir, options=OdometerOptions(threads=threads, zero_velocity=False))
     if not odo.manifest.logvar_outputs:
         raise InputError(f"{model_dir}: the model has no uncertainty heads")
     imu, times = sequence.imu, sequence.times_s

@@ -1,0 +1,90 @@
+"""Zero-velocity detection: the platform stands still, so the step's motion is zero (a ZUPT).
+
+Why: a learned odometer trained on moving platforms invents motion when nothing moves (the demo's
+car model estimated 5-8 m/s during a 2.6 s stop), and standing still is the first thing a robotics
+user checks.  Classical VIO treats it as a measurement: OpenVINS's zero-velocity update accepts
+"still" when the IMU agrees with rest *and* the tracked features barely move (its
+``zupt_max_disparity``).  Neither alone is enough: an IMU cannot tell rest from constant velocity
+(both read gravity only, no rotation), and image motion is small when the scene is far away or the
+frames are noisy.  So a step is still when all three hold:
+
+* gyro: the mean angular-rate norm over the frame interval is below ``zupt_max_gyro_rad_s``;
+* accelerometer: the norm of the mean specific force differs from gravity by less than
+  ``zupt_max_acc_deviation_m_s2`` (no linear acceleration along gravity; across it the norm grows
+  only as a^2 / 2g, so gentle horizontal acceleration, below ~1 m/s^2, is left to the image test --
+  without an attitude the IMU cannot tell a tilt from an acceleration);
+* image: the 90th percentile of the displacement of up to 64 corners tracked from the previous
+  frame to this one (pyramidal Lucas-Kanade at the network's input size) is below
+  ``zupt_max_disparity_px``.  A high percentile, not the median: while driving, the median corner
+  can sit on the distant horizon and barely move, the near ones do not.
+
+The image test (the only one that costs time, ~0.3 ms at 64 x 128) runs only when the IMU test
+passes.  The defaults were set on the synthetic world's car, MAV and hand-held motion, rendered
+clean and with the wide world's imaging noise (2 064 still and 8 336 moving frame intervals): they
+flag 94 % of the still intervals and zero 1.75 m of true motion in all, on intervals slower than
+1 m/s (the crawl into and out of a stop).  A still step keeps the pose (identity motion, no growth
+of the pose covariance) and raises ``StepStatus.ZERO_VELOCITY``; the network still runs, so its
+recurrent state follows the stream.  Turn it off with ``OdometerOptions(zero_velocity=False)``.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .imu import GRAVITY_M_S2
+
+if TYPE_CHECKING:
+    from .options import OdometerOptions
+
+__all__ = ["corner_disparity_px", "imu_still", "is_still"]
+
+#: corners tracked for the image test, and the fewest that must track for it to say "still"
+_MAX_CORNERS = 64
+_MIN_TRACKED = 8
+
+
+def imu_still(rows: NDArray[np.float64], opts: OdometerOptions) -> bool:
+    """The IMU rows ``(n, 7)`` ``[t, gyro xyz, acc xyz]`` of a frame interval agree with rest."""
+    if rows.shape[0] < 2:
+        return False
+    gyro = float(np.linalg.norm(rows[:, 1:4], axis=1).mean())
+    acc_dev = abs(float(np.linalg.norm(rows[:, 4:7].mean(axis=0))) - GRAVITY_M_S2)
+    return gyro < opts.zupt_max_gyro_rad_s and acc_dev < opts.zupt_max_acc_deviation_m_s2
+
+
+def _grey_u8(rgb: NDArray[np.float32]) -> NDArray[np.uint8]:
+    """A pre-processed frame ``(3, h, w) = x/255 - 0.5`` as the 8-bit grey image OpenCV tracks on."""
+    return np.clip((rgb.mean(axis=0) + 0.5) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def corner_disparity_px(prev_rgb: NDArray[np.float32], rgb: NDArray[np.float32],
+                        percentile: float = 90.0) -> float | None:
+    """The ``percentile`` of the displacement (px) of corners tracked from ``prev_rgb`` to ``rgb``.
+
+    Both are pre-processed frames ``(3, h, w)``.  None when fewer than 8 corners track (a
+    textureless or changed view: the image cannot confirm standing still).
+    """
+    import cv2
+
+    a, b = _grey_u8(prev_rgb), _grey_u8(rgb)
+    pts = cv2.goodFeaturesToTrack(a, maxCorners=_MAX_CORNERS, qualityLevel=0.01, minDistance=3)
+    if pts is None or len(pts) < _MIN_TRACKED:
+        return None
+    nxt, ok, _ = cv2.calcOpticalFlowPyrLK(a, b, pts, None, winSize=(9, 9), maxLevel=2)
+    ok = ok.ravel() == 1
+    if int(ok.sum()) < _MIN_TRACKED:
+        return None
+    d = np.linalg.norm((nxt - pts).reshape(-1, 2)[ok], axis=1)
+    return float(np.percentile(d, percentile))
+
+
+def is_still(rows: NDArray[np.float64], prev_rgb: NDArray[np.float32] | None, rgb: NDArray[np.float32],
+             opts: OdometerOptions) -> bool:
+    """Whether the frame interval is a zero-velocity one (the module docstring's three tests)."""
+    if not opts.zero_velocity or prev_rgb is None or not imu_still(rows, opts):
+        return False
+    d = corner_disparity_px(prev_rgb, rgb)
+    return d is not None and d < opts.zupt_max_disparity_px

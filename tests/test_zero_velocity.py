@@ -1,0 +1,136 @@
+"""Standing still (issue 17): the zero-velocity detector and the odometer's use of it.
+
+The IMU alone cannot tell rest from constant velocity, and the image alone is unsure when the
+scene is far or noisy: a step is still only when both agree (dbvio_runtime.zero_velocity).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dbvio_runtime import InputError, OdometerOptions, StepStatus
+from dbvio_runtime.imu import GRAVITY_M_S2
+from dbvio_runtime.zero_velocity import corner_disparity_px, imu_still, is_still
+
+OPTS = OdometerOptions()
+
+
+def _imu(n: int = 11, gyro=(0.0, 0.0, 0.0), acc=(0.0, 0.0, GRAVITY_M_S2), noise: float = 0.0, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, 0.1, n)
+    g = np.tile(gyro, (n, 1)) + rng.normal(0, noise * 0.1, (n, 3))
+    a = np.tile(acc, (n, 1)) + rng.normal(0, noise, (n, 3))
+    return np.column_stack([t, g, a])
+
+
+def _texture(h: int = 64, w: int = 128, seed: int = 0) -> np.ndarray:
+    """A smooth random texture as a pre-processed frame (3, h, w) = x/255 - 0.5, with room to shift."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    base = rng.random((h // 4 + 2, (w + 16) // 4 + 2)).astype(np.float32)
+    img = cv2.resize(base, (w + 16, h), interpolation=cv2.INTER_CUBIC)
+    img = (img - img.min()) / np.ptp(img) - 0.5
+    return np.repeat(img[None], 3, axis=0).astype(np.float32)
+
+
+def test_imu_at_rest_passes_and_rotation_or_acceleration_does_not():
+    assert imu_still(_imu(noise=0.01), OPTS)
+    tilted = GRAVITY_M_S2 * np.array([0.3, -0.2, np.sqrt(1 - 0.13)])  # at rest on a slope: any attitude
+    assert imu_still(_imu(acc=tilted), OPTS)
+    assert not imu_still(_imu(gyro=(0.0, 0.0, 0.1)), OPTS)  # turning in place
+    assert not imu_still(_imu(acc=(0.0, 0.0, GRAVITY_M_S2 + 0.3)), OPTS)  # accelerating along gravity
+    assert not imu_still(_imu(acc=(1.5, 0.0, GRAVITY_M_S2)), OPTS)  # ... or across it, if hard enough:
+    assert imu_still(_imu(acc=(0.5, 0.0, GRAVITY_M_S2)), OPTS)  # the norm grows as a^2 / 2g, the image test decides
+    assert not imu_still(_imu(n=1), OPTS)  # one sample says nothing about the interval
+    # constant velocity reads exactly like rest: the IMU test alone would zero a cruising car
+    assert imu_still(_imu(), OPTS)
+
+
+def test_corner_disparity_measures_image_motion_in_pixels():
+    img = _texture()
+    frame = img[:, :, :128]
+    assert corner_disparity_px(frame, frame.copy()) == pytest.approx(0.0, abs=1e-3)
+    shifted = img[:, :, 3:131]  # the scene moved 3 px to the left
+    assert corner_disparity_px(frame, shifted) == pytest.approx(3.0, abs=0.3)
+    flat = np.zeros_like(frame)
+    assert corner_disparity_px(flat, flat) is None  # nothing to track: the image cannot confirm rest
+
+
+def test_still_needs_imu_and_image_to_agree():
+    img = _texture()
+    frame, moved = img[:, :, :128], img[:, :, 2:130]
+    rest = _imu(noise=0.005)
+    assert is_still(rest, frame, frame.copy(), OPTS)
+    assert not is_still(rest, frame, moved, OPTS)  # constant velocity: the IMU says rest, the image does not
+    assert not is_still(_imu(gyro=(0.0, 0.2, 0.0)), frame, frame.copy(), OPTS)
+    assert not is_still(rest, None, frame, OPTS)  # no previous frame
+    assert not is_still(rest, frame, frame.copy(), OdometerOptions(zero_velocity=False))
+    # the thresholds are the options': a looser disparity accepts the 2 px motion
+    assert is_still(rest, frame, moved, OdometerOptions(zupt_max_disparity_px=5.0))
+
+
+@pytest.mark.parametrize("field,value", [("zero_velocity", 1), ("zupt_max_gyro_rad_s", 0.0),
+                                         ("zupt_max_acc_deviation_m_s2", -1.0),
+                                         ("zupt_max_disparity_px", float("inf")), ("zupt_max_disparity_px", True)])
+def test_options_are_validated(field, value):
+    with pytest.raises(InputError, match=field):
+        OdometerOptions(**{field: value})
+
+
+# ---------------------------------------------------------------- the odometer
+def _static_stream(n: int, hw=(40, 72), moving_px: float = 0.0, seed: int = 0):
+    """A camera at rest (or gliding at constant velocity, ``moving_px`` per frame) over a textured
+    scene, with an IMU at rest (the two are indistinguishable to it), 20 Hz frames, 200 Hz IMU."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    H, W = hw
+    base = rng.random((H // 3 + 4, (W + 8 * n) // 3 + 4, 3)).astype(np.float32)
+    tex = cv2.resize(base, (W + 8 * n + 8, H + 8), interpolation=cv2.INTER_CUBIC)
+    tex = np.clip((tex - tex.min()) / np.ptp(tex) * 255, 0, 255).astype(np.uint8)
+    frames = [tex[4:4 + H, int(round(i * moving_px)):int(round(i * moving_px)) + W].copy() for i in range(n)]
+    depth = np.full((H, W), 5.0, np.float32)
+    times = 100.0 + np.arange(n) / 20.0
+    blocks, t_prev = [], times[0] - 0.05
+    for t in times:
+        ts = np.arange(t_prev + 0.005, t + 1e-9, 0.005)
+        blocks.append(np.column_stack([ts, rng.normal(0, 1e-3, (ts.size, 3)),
+                                       np.tile([0.0, 0.0, GRAVITY_M_S2], (ts.size, 1)) + rng.normal(0, 0.01, (ts.size, 3))]))
+        t_prev = ts[-1]
+    return frames, depth, times, blocks
+
+
+def _run(odo, stream):
+    frames, depth, times, blocks = stream
+    odo.reset(R_world_cam0=np.eye(3))
+    return [odo.step(f, b, timestamp=float(t), depth=depth) for f, b, t in zip(frames, blocks, times)]
+
+
+def test_odometer_holds_the_pose_while_standing_still(full):
+    pytest.importorskip("torch")
+    from dbvio_runtime import Odometer
+
+    stream = _static_stream(8)
+    held = _run(Odometer.from_dir(full[1], options=OdometerOptions(threads=1)), stream)
+    assert all(r.status & StepStatus.ZERO_VELOCITY for r in held[1:])
+    assert not held[0].status & StepStatus.ZERO_VELOCITY  # the first frame has no interval
+    for r in held:
+        np.testing.assert_array_equal(r.T_world_cam, np.eye(4))
+        np.testing.assert_array_equal(r.trans, np.zeros(3))
+    if held[-1].pose_covariance is not None:  # a known zero motion adds no uncertainty
+        np.testing.assert_array_equal(held[-1].pose_covariance, held[0].pose_covariance)
+    # the same stream without the detector: the (untrained) network's own motion, no flag
+    raw = _run(Odometer.from_dir(full[1], options=OdometerOptions(threads=1, zero_velocity=False)), stream)
+    assert not any(r.status & StepStatus.ZERO_VELOCITY for r in raw)
+    assert np.linalg.norm(raw[-1].T_world_cam[:3, 3]) > 1e-4
+
+
+def test_constant_velocity_is_not_mistaken_for_rest(full):
+    """The IMU at rest while the image glides 2 px per frame (constant velocity): never flagged."""
+    pytest.importorskip("torch")
+    from dbvio_runtime import Odometer
+
+    res = _run(Odometer.from_dir(full[1], options=OdometerOptions(threads=1)), _static_stream(8, moving_px=2.0))
+    assert not any(r.status & StepStatus.ZERO_VELOCITY for r in res)
