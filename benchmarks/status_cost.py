@@ -8,7 +8,9 @@ The stream is a synthetic car drive rendered at the model's input size.  Measure
 over the same steps: the whole ``Odometer.step``, and each check on that step's inputs alone --
 ``image_status`` (on the pre-processed frame), ``depth_coverage`` (on the metric depth map),
 ``imu_status`` and ``frame_status`` (the interval's IMU rows, the recent frame intervals) and the
-covariance (``step_covariance`` + ``propagate_pose_covariance``).  The sum of the pieces over the
+covariance (``step_covariance`` + ``propagate_pose_covariance``), and the zero-velocity detector's
+two tests (``imu_still`` every step; ``corner_disparity_px``, the image test, only on steps whose
+IMU agrees with rest -- counted here as if it ran on every step, the worst case).  The sum of the pieces over the
 step bounds the overhead from above: inside the step ``image_status`` runs in the RGB encoder's
 worker, beside the other encoder.
 """
@@ -52,6 +54,7 @@ def measure(model_dir: Path, steps: int, threads: int | None) -> dict:
     from dbvio_runtime.health import depth_coverage, frame_status, image_status, imu_status
     from dbvio_runtime.preprocess import preprocess_rgb
     from dbvio_runtime.uncertainty import propagate_pose_covariance, step_covariance
+    from dbvio_runtime.zero_velocity import corner_disparity_px, imu_still
     from dbvio_train.data.synthetic import make_sequence
 
     odo = Odometer.from_dir(model_dir, options=OdometerOptions(threads=threads))
@@ -73,6 +76,7 @@ def measure(model_dir: Path, steps: int, threads: int | None) -> dict:
     # the pieces, on a mid-stream step's inputs
     i = n // 2
     rgb = preprocess_rgb(frames[i], h, w)
+    prev_rgb = preprocess_rgb(frames[i - 1], h, w)
     rows = imu[(imu[:, 0] >= times[i - 1] - 0.02) & (imu[:, 0] <= times[i] + 0.02)]
     opts, recent = odo.options, tuple(np.diff(times[:16]))
     lv = np.log(np.diag(r.covariance)) if r.covariance is not None else np.full(6, -8.0)
@@ -84,6 +88,8 @@ def measure(model_dir: Path, steps: int, threads: int | None) -> dict:
         "frame_status": _median_us(lambda: frame_status(0.1, recent, opts)),
         "covariance": _median_us(lambda: propagate_pose_covariance(P, r.rotvec, r.trans, step_covariance(lv, (1.0, 1.0)),
                                                                    R=r.delta[:3, :3])),  # as the odometer calls it
+        "zero_velocity_imu": _median_us(lambda: imu_still(rows, opts)),
+        "zero_velocity_image": _median_us(lambda: corner_disparity_px(prev_rgb, rgb)),
     }
     step_us = float(np.median(step_s) * 1e6)
     total = sum(pieces.values())
