@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{res['steps']} steps, {args.threads} threads)")
     for k, v in res["pieces_median_us"].items():
         print(f"  {k:19s} {v:7.1f} us  {100 * v / res['step_median_us']:5.2f} %")
-    print(f"  health flags + zero-velocity tests {res["health_total_us"]:.1f} us = {res['health_overhead_pct']:.2f} % of the step; "
+    print(f"  health flags + zero-velocity tests {res['health_total_us']:.1f} us = {res['health_overhead_pct']:.2f} % of the step; "
           f"with the covariance {res['overhead_pct']:.2f} %")
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2) + "\n")
