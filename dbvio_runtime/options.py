@@ -105,12 +105,13 @@ class OdometerOptions:
     zero_velocity: bool = True
     #: ... the mean gyro norm over the frame interval is below this (rad/s) ...
     zupt_max_gyro_rad_s: float = 0.02
-    #: ... the mean specific force's norm is within this of gravity (m/s^2; an IMU with a larger
-    #: accelerometer bias or scale error never passes: raise it to the unit's datasheet figure) ...
-    zupt_max_acc_deviation_m_s2: float = 0.05
+    #: ... the mean specific force's norm is within this of gravity (m/s^2: wide enough for the
+    #: turn-on accelerometer bias of a MEMS unit, e.g. the ADIS16448's 16 mg = 0.16 m/s^2; a unit with a
+    #: larger bias or scale error never passes: raise it to its datasheet figure) ...
+    zupt_max_acc_deviation_m_s2: float = 0.25
     #: ... and the 90th percentile of tracked corners' displacement is below this (px at the
     #: network's input size)
-    zupt_max_disparity_px: float = 0.3
+    zupt_max_disparity_px: float = 0.2
 
     def resolved_graph_cache(self) -> Path | None:
         if self.graph_cache is None:

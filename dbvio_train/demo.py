@@ -754,7 +754,7 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     if ood_seqs:
         timings["ood_eval"] = time.perf_counter() - t
     t = time.perf_counter()
-    static_check = _static_check(out, plan, static_seqs) if static_seqs else None
+    static_check = run_static_check(out, plan, static_seqs) if static_seqs else None
     if static_seqs:
         timings["static_check"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
@@ -808,7 +808,7 @@ def make_static_sequences(plan: DemoPlan, seed: int = 0, progress: bool = True, 
             for _, kw in tqdm(specs, desc="data: render static check", unit="seq", disable=not progress)]
 
 
-def _static_check(out: Path, plan: DemoPlan, seqs: list) -> dict[str, Any]:
+def run_static_check(out: Path, plan: DemoPlan, seqs: list) -> dict[str, Any]:
     """DB-VIO fp32 (runtime) on the static-check sequences with the zero-velocity detector (as
     shipped) and without it (the network alone), dead reckoning restarted at each static segment,
     and the detector's flags against the ground truth."""

@@ -37,11 +37,12 @@ def _texture(h: int = 64, w: int = 128, seed: int = 0) -> np.ndarray:
 
 def test_imu_at_rest_passes_and_rotation_or_acceleration_does_not():
     assert imu_still(_imu(noise=0.01), OPTS)
+    assert imu_still(_imu(acc=(0.09, -0.09, GRAVITY_M_S2 + 0.09)), OPTS)  # a MEMS unit's turn-on bias
     tilted = GRAVITY_M_S2 * np.array([0.3, -0.2, np.sqrt(1 - 0.13)])  # at rest on a slope: any attitude
     assert imu_still(_imu(acc=tilted), OPTS)
     assert not imu_still(_imu(gyro=(0.0, 0.0, 0.1)), OPTS)  # turning in place
     assert not imu_still(_imu(acc=(0.0, 0.0, GRAVITY_M_S2 + 0.3)), OPTS)  # accelerating along gravity
-    assert not imu_still(_imu(acc=(1.5, 0.0, GRAVITY_M_S2)), OPTS)  # ... or across it, if hard enough:
+    assert not imu_still(_imu(acc=(2.5, 0.0, GRAVITY_M_S2)), OPTS)  # ... or across it, if hard enough:
     assert imu_still(_imu(acc=(0.5, 0.0, GRAVITY_M_S2)), OPTS)  # the norm grows as a^2 / 2g, the image test decides
     assert not imu_still(_imu(n=1), OPTS)  # one sample says nothing about the interval
     # constant velocity reads exactly like rest: the IMU test alone would zero a cruising car
