@@ -808,11 +808,26 @@ def make_static_sequences(plan: DemoPlan, seed: int = 0, progress: bool = True, 
             for _, kw in tqdm(specs, desc="data: render static check", unit="seq", disable=not progress)]
 
 
+def _runtime_trajectory(out: Path, method: str, seq, steps_csv: bool = False,
+                        zero_velocity: bool = True) -> tuple[np.ndarray, Path | None]:
+    """``dbvio-run`` of the demo's fp32 model on ``seq``'s folder: ``T_world_cam`` in the ground truth's
+    world (written as TUM / KITTI under ``trajectories/<method>/``) and, with ``steps_csv``, the path
+    of the run's ``--steps-out`` log (``<name>.runtime.steps.csv``)."""
+    from dbvio_runtime.trajectory_io import read_tum
+
+    tum = out / "trajectories" / method / f"{seq.name}.runtime.tum.txt"
+    tum.parent.mkdir(parents=True, exist_ok=True)
+    steps = tum.with_suffix("").with_suffix(".steps.csv") if steps_csv else None
+    run_runtime(out / "model", out / "data" / seq.name, tum, steps, zero_velocity=zero_velocity)
+    T = seq.T_world_cam[0] @ read_tum(tum).T_world_cam
+    _write_trajectories(tum.parent, seq.name, seq.times_s, T)
+    return T, steps
+
+
 def run_static_check(out: Path, plan: DemoPlan, seqs: list) -> dict[str, Any]:
     """DB-VIO fp32 (runtime) on the static-check sequences with the zero-velocity detector (as
     shipped) and without it (the network alone), dead reckoning restarted at each static segment,
     and the detector's flags against the ground truth."""
-    from dbvio_runtime.trajectory_io import read_tum
     from dbvio_train.demo_static import detector_quality, pooled_quality, zero_velocity_flags
     from dbvio_train.eval.static import (TARGET_MEDIAN_SPEED_M_S, combine_static_motion,
                                          dead_reckoning_static_motion, static_motion)
@@ -825,12 +840,7 @@ def run_static_check(out: Path, plan: DemoPlan, seqs: list) -> dict[str, Any]:
     for seq in seqs:
         T_gt = seq.T_world_cam
         for key, zv in runs.items():
-            tum = out / "trajectories" / f"dbvio_fp32_{key}" / f"{seq.name}.runtime.tum.txt"
-            tum.parent.mkdir(parents=True, exist_ok=True)
-            steps = tum.with_suffix("").with_suffix(".steps.csv")
-            run_runtime(out / "model", out / "data" / seq.name, tum, steps, zero_velocity=zv)
-            T = T_gt[0] @ read_tum(tum).T_world_cam
-            _write_trajectories(tum.parent, seq.name, seq.times_s, T)
+            T, steps = _runtime_trajectory(out, f"dbvio_fp32_{key}", seq, steps_csv=True, zero_velocity=zv)
             v = evaluate_sequence(T_gt, T, plan.lengths_m)
             scores[key][seq.name] = {k: v[k] for k in SCORE_KEYS}
             static[key][seq.name] = static_motion(seq.times_s, T, T_gt)
@@ -854,7 +864,6 @@ def run_static_check(out: Path, plan: DemoPlan, seqs: list) -> dict[str, Any]:
 def _ood_eval(out: Path, plan: DemoPlan, ood_seqs: list, in_dist: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """DB-VIO fp32 (runtime) on the OOD held-out set, beside its in-distribution scores on the same
     trajectories; ``transfer_gap`` = OOD minus in-distribution, per metric (averages)."""
-    from dbvio_runtime.trajectory_io import read_tum
     from dbvio_train.eval.static import static_motion
     from dbvio_train.train.evaluate import evaluate_sequence
 
@@ -864,12 +873,8 @@ def _ood_eval(out: Path, plan: DemoPlan, ood_seqs: list, in_dist: dict[str, dict
     pairs = {}
     for seq in ood_seqs:
         base = seq.name.removeprefix("ood_")  # the in-distribution held-out sequence of the same trajectory
-        tum = out / "trajectories" / "dbvio_fp32_ood" / f"{seq.name}.runtime.tum.txt"
-        tum.parent.mkdir(parents=True, exist_ok=True)
-        run_runtime(out / "model", out / "data" / seq.name, tum)
         T_gt = seq.T_world_cam
-        T = T_gt[0] @ read_tum(tum).T_world_cam
-        _write_trajectories(tum.parent, seq.name, seq.times_s, T)
+        T, _ = _runtime_trajectory(out, "dbvio_fp32_ood", seq)
         v = evaluate_sequence(T_gt, T, plan.lengths_m)
         per_ood[base] = {k: v[k] for k in SCORE_KEYS}
         per_id[base] = {k: in_dist[base][k] for k in SCORE_KEYS}
