@@ -119,18 +119,11 @@ class DemoPlan:
     #: zero-velocity detector (:mod:`dbvio_train.demo_static`), and the ``reserve_s`` they add
     static_held_out: int = 1
     static_reserve_s: float = 20.0
-    #: ``--world wide``: the training set as (generated drives, replays, seconds each) instead of
-    #: ``train_car`` / ``train_replay`` / ``train_seconds`` (None: unchanged).  Why: every wide
-    #: sequence has its own camera, imaging chain and appearance, and with 14 of them the model
-    #: memorised its training sequences (t_rel 4-7 % there, 30-62 % held out at 2 250 steps) instead
-    #: of learning motion that transfers; the same frames cut into more, shorter sequences show it
-    #: twice as many cameras and scenes (:func:`plan_for_world`)
-    wide_training: tuple[int, int, float] | None = None
 
 
 FULL = DemoPlan("demo.toml", 64, 128, train_car=7, train_replay=7, train_seconds=30.0, test_car=2, test_replay=2,
                 test_seconds=60.0, lengths_m=(100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0),
-                budget_s=900.0, wide_training=(14, 14, 15.0))
+                budget_s=900.0)
 QUICK = DemoPlan("demo_quick.toml", 32, 64, train_car=1, train_replay=1, train_seconds=5.0, test_car=1,
                  test_replay=0, test_seconds=12.0, lengths_m=(10.0, 20.0, 30.0, 40.0), calibration_pairs=4,
                  uncertainty_calibration_sequences=1)
@@ -204,16 +197,6 @@ def _mav_specs(plan: DemoPlan, seed: int) -> list[tuple[str, dict[str, Any]]]:
     return specs
 
 
-def plan_for_world(plan: DemoPlan, world: str) -> DemoPlan:
-    """``plan`` with the training set of ``world`` (:attr:`DemoPlan.wide_training`); held-out unchanged."""
-    if world != "wide" or plan.wide_training is None:
-        return plan
-    from dataclasses import replace
-
-    n_car, n_replay, seconds = plan.wide_training
-    return replace(plan, train_car=n_car, train_replay=n_replay, train_seconds=seconds)
-
-
 def dataset_specs(plan: DemoPlan, seed: int = 0, world: str = "default",
                   without: tuple[str, ...] = ()) -> list[tuple[str, dict[str, Any]]]:
     """``(split, make_sequence kwargs)`` of every demo sequence; checks the splits are disjoint.
@@ -223,7 +206,7 @@ def dataset_specs(plan: DemoPlan, seed: int = 0, world: str = "default",
     """
     from dbvio_train.demo_world import world_specs
 
-    return world_specs(_plan_specs(plan_for_world(plan, world), seed), plan.preset, world, seed, without)
+    return world_specs(_plan_specs(plan, seed), plan.preset, world, seed, without)
 
 
 def _plan_specs(plan: DemoPlan, seed: int) -> list[tuple[str, dict[str, Any]]]:
@@ -636,7 +619,7 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
                              "right camera, so --depth-source stereo is not supported with it")
         from dataclasses import replace
 
-        plan = replace(plan_for_world(plan, world), reserve_s=plan.reserve_s + plan.ood_reserve_s)
+        plan = replace(plan, reserve_s=plan.reserve_s + plan.ood_reserve_s)
         depth_source = "rendered" if "depth" in wide_without else "mono"
     if plan.static_held_out:
         from dataclasses import replace

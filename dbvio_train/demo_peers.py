@@ -73,7 +73,6 @@ def run_peers(out: str | Path, quick: bool = False, seed: int = 0, preset: str =
         plan = dataclasses.replace(plan, stereo_baseline_m=0.54)
     t0 = time.perf_counter()
     world = results.get("world", {})
-    plan = demo.plan_for_world(plan, world.get("name", "default"))
     train_seqs, test_seqs = demo.make_datasets(plan, seed, progress, world.get("name", "default"),
                                                tuple(world.get("without", ())))
     if [s.name for s in test_seqs] != results["held_out_sequences"]:

@@ -139,19 +139,13 @@ def test_wide_world_specs():
 
     default = dataset_specs(FULL)
     wide = dataset_specs(FULL, world="wide")
-    # the same held-out set; the training set cut into more, shorter sequences (DemoPlan.wide_training)
-    assert [(s, kw["seed"]) for s, kw in wide if s == "test"] == [(s, kw["seed"]) for s, kw in default if s == "test"]
-    n_car, n_replay, seconds = FULL.wide_training
-    train = [kw for s, kw in wide if s == "train"]
-    assert len(train) == n_car + n_replay and all(kw["seconds"] == seconds for kw in train)
-    frames = lambda specs: sum(kw["seconds"] for s, kw in specs if s == "train")  # noqa: E731
-    assert frames(wide) == frames(default)  # as many training frames as the default world
+    assert [(s, kw["seed"]) for s, kw in wide] == [(s, kw["seed"]) for s, kw in default]
     for _, kw in wide:
         assert kw["imaging"] == "train" and kw["depth_degradation"] == WIDE_DEPTH
         assert isinstance(kw["imu_errors"], ImuErrorModel) and kw["imu_errors"].name == "OXTS RT3003"
         assert kw["appearance"].natural_prob > 0
     presets = [(s, kw["preset"]) for s, kw in wide if kw["preset"].startswith("car")]
-    assert presets.count(("train", "car_stops")) == 5 and presets.count(("test", "car_stops")) == 1
+    assert presets.count(("train", "car_stops")) == 3 and presets.count(("test", "car_stops")) == 1
     ood = ood_specs(wide, FULL.ood_held_out)
     assert len(ood) == 2 and all(kw["imaging"] == "ood" for kw in ood)
     assert {kw["seed"] for kw in ood} <= {kw["seed"] for s, kw in wide if s == "test"}
