@@ -33,7 +33,6 @@ def main(argv: list[str] | None = None) -> int:
     plan = demo.PLANS[(results["preset"], bool(results["plan"].get("config", "").endswith("_quick.toml")))]
     world = results.get("world", {})
     name, without = world.get("name", "default"), tuple(world.get("without", ()))
-    plan = demo.plan_for_world(plan, name)
     seqs = demo.make_static_sequences(plan, 0, False, name, without)
     for seq in seqs:
         write_euroc(seq, args.demo / "data" / seq.name, depth=True)
