@@ -21,8 +21,8 @@ frames are noisy.  So a step is still when all three hold:
 The image test (the only one that costs time, ~0.3 ms at 64 x 128) runs only when the IMU test
 passes.  The defaults were set on the synthetic world's car, MAV and hand-held motion, rendered
 clean and with the wide world's imaging noise (2 064 still and 8 336 moving frame intervals): they
-flag 94 % of the still intervals and zero 1.70 m of true motion in all, on intervals slower than
-0.75 m/s (the crawl into and out of a stop).  The accelerometer test is loose on purpose (0.25
+flag 94 % of the still intervals and zero 1.87 m of true motion in all (159 of the moving
+intervals, all slower than 1.14 m/s: the crawl into and out of a stop).  The accelerometer test is loose on purpose (0.25
 m/s^2): a first setting of 0.05 m/s^2 caught only 22 % of the demo's still intervals, whose IMU has
 a 0.05 m/s^2 bias per axis; without any accelerometer test the same set zeroes 2.6 m at up to 1.1
 m/s, so the image test does most of the work.  A still step keeps the pose (identity motion, no growth
