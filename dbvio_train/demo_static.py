@@ -51,8 +51,9 @@ def detector_quality(times_s: np.ndarray, T_gt: np.ndarray, flags: np.ndarray) -
         raise ValueError(f"{len(flags)} flags for {len(dt)} frame intervals")
     still = step_m / dt < STATIC_SPEED_M_S
     wrong = flags & ~still
-    return {"still_intervals": int(still.sum()), "flagged_intervals": int(flags.sum()),
-            "caught_fraction": float((flags & still).sum() / still.sum()) if still.any() else None,
+    caught = int((flags & still).sum())
+    return {"still_intervals": int(still.sum()), "flagged_intervals": int(flags.sum()), "caught_intervals": caught,
+            "caught_fraction": caught / int(still.sum()) if still.any() else None,
             "false_flag_intervals": int(wrong.sum()), "true_motion_zeroed_m": float(step_m[wrong].sum()),
             "fastest_false_flag_m_s": float((step_m / dt)[wrong].max()) if wrong.any() else None}
 
@@ -60,11 +61,10 @@ def detector_quality(times_s: np.ndarray, T_gt: np.ndarray, flags: np.ndarray) -
 def pooled_quality(per_seq: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """:func:`detector_quality` summed over sequences."""
     still = sum(q["still_intervals"] for q in per_seq.values())
-    caught = sum(round(q["caught_fraction"] * q["still_intervals"]) for q in per_seq.values()
-                 if q["caught_fraction"] is not None)
+    caught = sum(q["caught_intervals"] for q in per_seq.values())
     fastest = [q["fastest_false_flag_m_s"] for q in per_seq.values() if q["fastest_false_flag_m_s"] is not None]
     return {"still_intervals": still, "flagged_intervals": sum(q["flagged_intervals"] for q in per_seq.values()),
-            "caught_fraction": caught / still if still else None,
+            "caught_intervals": caught, "caught_fraction": caught / still if still else None,
             "false_flag_intervals": sum(q["false_flag_intervals"] for q in per_seq.values()),
             "true_motion_zeroed_m": sum(q["true_motion_zeroed_m"] for q in per_seq.values()),
             "fastest_false_flag_m_s": max(fastest) if fastest else None}

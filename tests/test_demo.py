@@ -211,3 +211,24 @@ def test_quick_wide_demo_end_to_end(tmp_path):
     report = (out / "report.md").read_text()
     assert "## Out-of-distribution imaging (transfer gap)" in report and "DB-VIO fp32 (OOD imaging)" in report
     assert "World: `wide`" in report and "## Standing still" in report
+
+
+def test_static_check_scores_the_detector_against_the_ground_truth():
+    """demo_static: still intervals caught, and the true motion zeroed on the intervals flagged while moving."""
+    import numpy as np
+
+    from dbvio_train.demo_static import detector_quality, pooled_quality
+
+    t = np.arange(6) * 0.1
+    T = np.repeat(np.eye(4)[None], 6, axis=0)
+    T[3:, 0, 3] = [0.05, 0.15, 0.25]  # still for three intervals, then 0.5, 1.0, 1.0 m/s
+    flags = np.array([True, True, True, False, False])  # the third (0.05 m at 0.5 m/s) flagged wrongly
+    q = detector_quality(t, T, flags)
+    assert (q["still_intervals"], q["flagged_intervals"], q["caught_intervals"]) == (2, 3, 2)
+    assert q["caught_fraction"] == 1.0 and q["false_flag_intervals"] == 1
+    assert q["true_motion_zeroed_m"] == pytest.approx(0.05) and q["fastest_false_flag_m_s"] == pytest.approx(0.5)
+    pooled = pooled_quality({"a": q, "b": detector_quality(t, T, np.zeros(5, bool))})
+    assert (pooled["still_intervals"], pooled["caught_intervals"], pooled["false_flag_intervals"]) == (4, 2, 1)
+    assert pooled["caught_fraction"] == 0.5
+    with pytest.raises(ValueError, match="frame intervals"):
+        detector_quality(t, T, flags[:3])
