@@ -133,10 +133,10 @@ class GraphSession:
         #: the providers onnxruntime really gave us (it silently falls back to CPU)
         self.providers = tuple(self.session.get_providers())
 
-    def run(self, env: Mapping[str, NDArray[np.float32]]) -> dict[str, NDArray[np.float32]]:
+    def run(self, env: Mapping[str, NDArray[np.float32]], run_options: Any = None) -> dict[str, NDArray[np.float32]]:
         """Feed this graph's inputs from ``env`` (contiguous float32 arrays are passed without copies)."""
         feeds = {n: env[n] for n in self.input_names}
-        outs = self.session.run(self.output_names, feeds)
+        outs = self.session.run(self.output_names, feeds, run_options)
         return dict(zip(self.output_names, outs))
 
     def run_and_shrink_arena(self, env: Mapping[str, NDArray[np.float32]]) -> dict[str, NDArray[np.float32]]:
@@ -150,11 +150,9 @@ class GraphSession:
         arena chunks and go with their session.  Needs an arena (``memory_arena`` not ``"off"``:
         onnxruntime refuses the shrink then).
         """
-        ort = _ort()
-        ro = ort.RunOptions()
+        ro = _ort().RunOptions()
         ro.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
-        outs = self.session.run(self.output_names, {n: env[n] for n in self.input_names}, ro)
-        return dict(zip(self.output_names, outs))
+        return self.run(env, ro)
 
 
 def _graph_name(spec: GraphSpec) -> str:
