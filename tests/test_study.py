@@ -86,6 +86,26 @@ def test_resume_reads_finished_rows_back(study, monkeypatch):
     assert alias["same_as"] == "full" and alias["ate_rmse_m"] == doc["rows"]["full"]["ate_rmse_m"]
 
 
+def test_report_only_tables_what_is_finished_and_trains_nothing(study, monkeypatch, capsys):
+    out, doc = study
+
+    def no_training(*a, **k):
+        raise AssertionError("--report-only trained or rendered something")
+
+    monkeypatch.setattr("dbvio_train.train.loop.train", no_training)
+    monkeypatch.setattr("dbvio_train.demo.make_datasets", no_training)
+    # 3 seeds asked, 2 finished; `none` and `vsvio` never ran: left out, not trained
+    assert study_main(["--preset", "tiny", "--out", str(out), "--seeds", "3", "--budget", "tiny", "--report-only",
+                       "--rows", "none", "dgf", "full", "full_depth_gt", "vsvio", "imu_dead_reckoning",
+                       "--quiet"]) == 0
+    rep = json.loads((out / "study.json").read_text())
+    assert list(rep["rows"]) == ["dgf", "full", "full_depth_gt", "imu_dead_reckoning"]
+    assert rep["rows"]["full"]["t_rel_pct"] == doc["rows"]["full"]["t_rel_pct"]
+    assert rep["rows"]["full"]["seeds"] == [0, 1] and rep["rows"]["full_depth_gt"]["same_as"] == "full"
+    assert len(rep["rows"]["imu_dead_reckoning"]["t_rel_pct"]["runs"]) == 1
+    assert "--report-only" in rep["command"] and "`none`" not in (out / "study.md").read_text()
+
+
 def test_a_resumed_folder_must_keep_its_budget(study, capsys):
     out, _ = study
     with pytest.raises(StudyError, match="equal budgets"):

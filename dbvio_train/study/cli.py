@@ -25,6 +25,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--budget", default="study",
                    help=f"steps per front-end and per row: one of {sorted(BUDGETS)} or FRONTEND_STEPS,ROW_STEPS "
                         "(default study; a resumed folder must use the same)")
+    p.add_argument("--report-only", action="store_true",
+                   help="train nothing: write the report from the runs DIR has finished (rows with none left out)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p
 
@@ -36,7 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         doc = run_study(get_preset(args.preset), args.out, seeds=args.seeds, rows=args.rows,
-                        budget=parse_budget(args.budget), progress=not args.quiet, argv=argv)
+                        budget=parse_budget(args.budget), progress=not args.quiet, argv=argv,
+                        report_only=args.report_only)
     except DBVIO_ERRORS as e:
         print(f"dbvio-study: error: {e}", file=sys.stderr)
         return 2

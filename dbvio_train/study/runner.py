@@ -366,8 +366,14 @@ def _jsonable(d: dict) -> dict:
 
 
 def run_study(preset: StudyPreset, out: str | Path, seeds: int = 3, rows: list[str] | None = None,
-              budget: Budget | None = None, progress: bool = True, argv: list[str] | None = None) -> dict:
-    """Run (or resume) the study into ``out``; returns the content of ``study.json``."""
+              budget: Budget | None = None, progress: bool = True, argv: list[str] | None = None,
+              report_only: bool = False) -> dict:
+    """Run (or resume) the study into ``out``; returns the content of ``study.json``.
+
+    ``report_only``: train and run nothing; report every chosen row with the runs it has finished
+    (a learned row over the seeds ``< seeds`` that are done, so a study run in parts gets one table
+    of all its rows; the ``runs`` column says how many each has), leaving out rows with none.
+    """
     import torch
 
     from .presets import BUDGETS
@@ -381,6 +387,10 @@ def run_study(preset: StudyPreset, out: str | Path, seeds: int = 3, rows: list[s
     t0 = time.perf_counter()
     runner = StudyRunner(preset, out, budget, progress)
     chosen = rows_for(preset.rows, rows)
+    if report_only:
+        runs = _finished_runs(runner, chosen, seeds)
+        return write_report(runner, [r for r in chosen if r.key in runs], runs, seeds, time.perf_counter() - t0,
+                            argv or [])
     runs: dict[str, list[dict]] = {}
     # one depth source at a time (its frames in memory), seeds inside it; aliases take their source's runs
     for depth in ("rendered", "mono", "stereo"):
@@ -394,3 +404,17 @@ def run_study(preset: StudyPreset, out: str | Path, seeds: int = 3, rows: list[s
         runs[row.key] = runs.get(row.same_as) or [runner.learned_run(dataclasses.replace(
             row, key=row.same_as, same_as=None), s) for s in range(seeds)]
     return write_report(runner, chosen, runs, seeds, time.perf_counter() - t0, argv or [])
+
+
+def _finished_runs(runner: StudyRunner, chosen: list[Row], seeds: int) -> dict[str, list[dict]]:
+    """``{row key: its finished runs}`` read from the folder (aliases take their source's)."""
+    runs: dict[str, list[dict]] = {}
+    for row in chosen:
+        key = row.same_as or row.key
+        if row.kind == "peer":
+            found = [d for d in (runner.done(key, None),) if d is not None]
+        else:
+            found = [d for s in range(seeds) if (d := runner.done(key, s)) is not None]
+        if found:
+            runs[row.key] = found
+    return runs
