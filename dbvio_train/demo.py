@@ -110,10 +110,10 @@ class DemoPlan:
     #: seconds of a replay sequence (None: ``train_seconds`` / ``test_seconds``)
     train_replay_seconds: float | None = None
     test_replay_seconds: float | None = None
-    #: ``--world wide``: how many held-out sequences (evenly picked) are rendered again with the
-    #: out-of-distribution imaging family (:func:`dbvio_train.demo_world.ood_specs`)
+    #: how many held-out sequences (evenly picked) are rendered again with the out-of-distribution
+    #: imaging family (:func:`dbvio_train.demo_world.ood_specs`; both worlds, not with stereo depth)
     ood_held_out: int = 2
-    #: ``--world wide``: extra ``reserve_s`` for running DB-VIO fp32 on the OOD set after training
+    #: extra ``reserve_s`` for running DB-VIO fp32 on the OOD set after training
     ood_reserve_s: float = 40.0
     #: held-out sequences of the preset's stopping motion, scored with and without the runtime's
     #: zero-velocity detector (:mod:`dbvio_train.demo_static`), and the ``reserve_s`` they add
@@ -261,15 +261,17 @@ def make_datasets(plan: DemoPlan, seed: int = 0, progress: bool = True, world: s
     return train_seqs, test_seqs
 
 
-def make_ood_sequences(plan: DemoPlan, seed: int = 0, progress: bool = True,
+def make_ood_sequences(plan: DemoPlan, seed: int = 0, progress: bool = True, world: str = "default",
                        without: tuple[str, ...] = ()) -> list:
-    """The wide world's out-of-distribution held-out set: ``plan.ood_held_out`` held-out sequences
-    rendered with the ``"ood"`` imaging family, named ``ood_test_...``."""
+    """The out-of-distribution held-out set: ``plan.ood_held_out`` of ``world``'s held-out sequences
+    rendered again with the ``"ood"`` imaging family (same trajectory, scene and IMU), named
+    ``ood_test_...``.  Its settings are outside the wide world's ranges, and the default world
+    trains on the clean pinhole camera alone, so in either world no training sequence had them."""
     from tqdm import tqdm
 
     from dbvio_train.demo_world import ood_specs
 
-    specs = ood_specs(dataset_specs(plan, seed, "wide", without), plan.ood_held_out)
+    specs = ood_specs(dataset_specs(plan, seed, world, without), plan.ood_held_out)
     return [_render(plan, f"ood_test_{kw['preset']}_s{kw['seed']}", kw)
             for kw in tqdm(specs, desc="data: render OOD", unit="seq", disable=not progress)]
 
@@ -619,8 +621,13 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
                              "right camera, so --depth-source stereo is not supported with it")
         from dataclasses import replace
 
-        plan = replace(plan, reserve_s=plan.reserve_s + plan.ood_reserve_s)
         depth_source = "rendered" if "depth" in wide_without else "mono"
+    # the OOD imaging chain renders no right camera: a stereo demo has no OOD set
+    with_ood = plan.ood_held_out > 0 and plan.stereo_baseline_m is None
+    if with_ood:
+        from dataclasses import replace
+
+        plan = replace(plan, reserve_s=plan.reserve_s + plan.ood_reserve_s)
     if plan.static_held_out:
         from dataclasses import replace
 
@@ -633,7 +640,7 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
 
     # 1. data
     train_seqs, test_seqs = make_datasets(plan, seed, progress, world, wide_without)
-    ood_seqs = make_ood_sequences(plan, seed, progress, wide_without) if world == "wide" else []
+    ood_seqs = make_ood_sequences(plan, seed, progress, world, wide_without) if with_ood else []
     static_seqs = make_static_sequences(plan, seed, progress, world, wide_without)
     for seq in test_seqs + ood_seqs + static_seqs:  # stereo: no depth0, so dbvio-run computes depth from cam0/cam1
         write_euroc(seq, out / "data" / seq.name, depth=plan.stereo_baseline_m is None)
@@ -893,8 +900,9 @@ def _ood_report(results: dict) -> list[str]:
     g = ood["transfer_gap"]
     return ["## Out-of-distribution imaging (transfer gap)", "",
             "The held-out trajectories below rendered again with the `ood` imaging family of "
-            "`image_formation` (intrinsics, distortion, grayscale, blur, noise, JPEG outside every training "
-            "range; draws in results.json `ood.imaging`), run by the same DB-VIO fp32 runtime.", "",
+            "`image_formation` (intrinsics, distortion, grayscale, blur, noise, JPEG outside the wide world's "
+            "ranges, so outside every training sequence's; draws in results.json `ood.imaging`), run by the same "
+            "DB-VIO fp32 runtime.", "",
             table, "",
             f"Transfer gap (OOD minus in-distribution, averages): **t_rel {g['t_rel_pct']:+.2f} %**, "
             f"r_rel {g['r_rel_deg_per_km']:+.1f} deg/km, ATE {g['ate_rmse_m']:+.2f} m.", ""]

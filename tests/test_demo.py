@@ -68,6 +68,14 @@ def test_quick_demo_end_to_end(tmp_path):
     # held still: wherever the detector fired, the shipped run did not move; the network alone did
     assert sc["with_zero_velocity"]["static"]["path_m"] < sc["network_only"]["static"]["path_m"]
     assert "Standing-still check" in report
+    # issue 17: the default world's demo has its out-of-distribution held-out set too (imaging never trained on)
+    seq = results["held_out_sequences"][0]
+    ood = results["ood"]
+    assert ood["sequences"] == {seq: f"ood_{seq}"} and ood["imaging"][f"ood_{seq}"]["family"] == "ood"
+    assert results["world"]["imaging"].startswith("none")  # trained on the clean pinhole camera alone
+    assert ood["transfer_gap"]["t_rel_pct"] == pytest.approx(
+        ood["dbvio_fp32"]["t_rel_pct"] - ood["dbvio_fp32_in_distribution"]["t_rel_pct"])
+    assert "## Out-of-distribution imaging (transfer gap)" in report
 
 
 def test_mav_plan_keeps_v1_02_windows_apart_and_draws_an_imu_unit():
