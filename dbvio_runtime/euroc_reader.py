@@ -31,7 +31,7 @@ def _synced_files(folder: Path, t_ns: NDArray[np.int64], mismatch: str) -> tuple
     csv = folder / "data.csv"
     if not csv.is_file():
         return None
-    rows, lines = read_rows(csv, 2, ",", min_cols=True)
+    rows, lines = read_rows(csv, 2, ",", min_cols=True, what="EuRoC image list")
     ts = parse_ns(csv, rows, lines)
     if ts.shape != t_ns.shape or np.any(ts != t_ns):
         raise DataFormatError(mismatch, csv)
@@ -57,12 +57,12 @@ class EurocSequence(FileSequence):
         root = Path(seq_dir)
         mav = root / "mav0" if (root / "mav0").is_dir() else root
         cam_csv = mav / "cam0" / "data.csv"
-        rows, lines = read_rows(cam_csv, 2, ",", min_cols=True)
+        rows, lines = read_rows(cam_csv, 2, ",", min_cols=True, what="EuRoC cam0")
         t = parse_ns(cam_csv, rows, lines)
         files = tuple(mav / "cam0" / "data" / r[1] for r in rows)
 
         imu_csv = mav / "imu0" / "data.csv"
-        irows, ilines = read_rows(imu_csv, 7, ",", min_cols=True)
+        irows, ilines = read_rows(imu_csv, 7, ",", min_cols=True, what="EuRoC imu0")
         imu = np.empty((len(irows), 7))
         imu[:, 1:] = parse_floats(imu_csv, irows, ilines, start_col=1)
         imu[:, 0] = parse_ns(imu_csv, irows, ilines).astype(np.float64) * 1e-9

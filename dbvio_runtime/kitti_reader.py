@@ -179,7 +179,7 @@ def kitti_T_body_cam(date_dir: Path) -> NDArray[np.float64]:
 
 
 def _read_poses(path: Path) -> NDArray[np.float64]:
-    rows, lines = read_rows(require_file(path, "poses file"), 12)
+    rows, lines = read_rows(require_file(path, "poses file"), 12, what="KITTI pose")
     vals = parse_floats(path, rows, lines)
     T = np.tile(np.eye(4), (len(rows), 1, 1))
     T[:, :3, :4] = vals.reshape(-1, 3, 4)

@@ -43,13 +43,13 @@ def runtime_seq(tmp_path):
 
 # line 1 of each CSV is the header: data rows start at line 2
 RUNTIME_CSV_FAULTS = {
-    "cam_truncated_row": ("cam0/data.csv", 3, lambda s: s.split(",")[0], "expected 2"),
+    "cam_truncated_row": ("cam0/data.csv", 3, lambda s: s.split(",")[0], "EuRoC cam0 row: expected 2"),
     "cam_bad_timestamp": ("cam0/data.csv", 4, lambda s: "12x" + s, "not an integer"),
     "cam_backwards": ("cam0/data.csv", 5, lambda s: "1," + s.split(",")[1], "increasing"),
     "imu_nan": ("imu0/data.csv", 7, lambda s: s.rsplit(",", 1)[0] + ",nan", "NaN"),
     "imu_inf": ("imu0/data.csv", 8, lambda s: s.rsplit(",", 1)[0] + ",inf", "NaN or Inf"),
     "imu_text": ("imu0/data.csv", 9, lambda s: s.rsplit(",", 1)[0] + ",9.8.1", "non-numeric"),
-    "imu_cut_mid_row": ("imu0/data.csv", 10, lambda s: s[: len(s) // 2].rstrip(",").rsplit(",", 1)[0], "expected 7"),
+    "imu_cut_mid_row": ("imu0/data.csv", 10, lambda s: s[: len(s) // 2].rstrip(",").rsplit(",", 1)[0], "EuRoC imu0 row: expected 7"),
     "imu_binary": ("imu0/data.csv", 11, lambda s: "\udcff\x00\x01", "expected 7|not an integer"),
     "depth_timestamp_mismatch": ("depth0/data.csv", 3, lambda s: str(int(s.split(",")[0]) + 1) + "," + s.split(",")[1],
                                  "equal the camera"),
@@ -247,6 +247,8 @@ def test_kitti_faults_name_file_and_line(kitti_paths, fault):
     with pytest.raises(DataFormatError) as e:
         _load_kitti(p)
     assert e.value.path == target and e.value.line == line, str(e.value)
+    if fault == "poses_truncated":  # the reader names the kind of row
+        assert "KITTI pose row: expected 12 fields, got 11" in str(e.value)
     FAULTS["injected"] += 1
 
 
