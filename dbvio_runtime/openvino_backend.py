@@ -315,9 +315,26 @@ def load_openvino_sessions(manifest: Manifest, opts: Any,
 
 
 def available() -> bool:
-    """Whether openvino can be imported (without importing it twice)."""
+    """Whether the openvino package is installed -- found, not imported: importing it maps ~20 MB
+    of libraries (``benchmarks/int8_rss_breakdown.py``) that a process whose graphs all run on
+    onnxruntime (forced, or chosen and cached) should not carry.  A broken install passes this
+    and fails when a session is built (:class:`OpenVinoNotInstalledError`, a skipped candidate)."""
+    import importlib.util
+    import sys
+
+    if "openvino" in sys.modules:  # imported already (True), or blocked with None (False)
+        return sys.modules["openvino"] is not None
     try:
-        _ov()
-    except OpenVinoNotInstalledError:
+        return importlib.util.find_spec("openvino") is not None
+    except (ImportError, ValueError):
         return False
-    return True
+
+
+def installed_version() -> str | None:
+    """The installed openvino's version (package metadata; nothing imported), or None."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("openvino")
+    except metadata.PackageNotFoundError:
+        return None

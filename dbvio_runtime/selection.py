@@ -133,11 +133,11 @@ def time_session(session: Any, feeds: dict[str, np.ndarray], runs: int = TRIAL_R
 def _versions() -> dict[str, str]:
     import onnxruntime
 
-    out = {"onnxruntime": onnxruntime.__version__}
-    if openvino_available():
-        import openvino
+    from .openvino_backend import installed_version
 
-        out["openvino"] = openvino.__version__
+    out = {"onnxruntime": onnxruntime.__version__}
+    if (ov := installed_version()) is not None:
+        out["openvino"] = ov
     return out
 
 
@@ -198,7 +198,7 @@ def open_chosen(manifest: Manifest, spec: GraphSpec, threads: int | None, opts: 
     hit = cache.lookup(spec, key, cands) if cache else None
     if hit is not None:
         return open_candidate(manifest, spec, hit, threads, opts), Choice(spec.name, hit, {}, {}, True)
-    from .openvino_backend import OpenVinoUnsupportedGraphError
+    from .openvino_backend import OpenVinoNotInstalledError, OpenVinoUnsupportedGraphError
 
     feeds = trial_inputs(spec)
     best: tuple[float, Candidate] | None = None
@@ -209,7 +209,7 @@ def open_chosen(manifest: Manifest, spec: GraphSpec, threads: int | None, opts: 
         last = None  # one candidate's session alive at a time: the trial's peak is its largest, not two
         try:
             session = open_candidate(manifest, spec, cand, threads, opts)
-        except OpenVinoUnsupportedGraphError as e:
+        except (OpenVinoUnsupportedGraphError, OpenVinoNotInstalledError) as e:  # NotInstalled: found, broken
             skipped[cand.label] = str(e)[:300]
             continue
         ms = time_session(session, feeds)

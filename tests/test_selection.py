@@ -106,6 +106,25 @@ def test_bad_options_and_a_tampered_variant_are_refused(lowered_int8, tmp_path):
         Odometer.from_dir(bad, options=_opts(tmp_path, backend="onnxruntime", int8_conv="qlinearconv"))
 
 
+def test_a_process_whose_graphs_run_on_onnxruntime_never_imports_openvino(lowered_int8, tmp_path):
+    """Forced onnxruntime: openvino (~20 MB of libraries) stays unimported, even where it is installed
+    (its version still keys the cached choices: package metadata, not an import)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from dbvio_runtime import Odometer, OdometerOptions; "
+            f"o = Odometer.from_dir({str(lowered_int8)!r}, options=OdometerOptions(threads=1, backend='onnxruntime', "
+            f"graph_cache={str(tmp_path / 'cache')!r})); "
+            "assert o.graph_choices['rgb_encoder']['backend'] == 'onnxruntime'; "
+            "print('openvino' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "False"
+    from dbvio_runtime.selection import _versions
+
+    assert ("openvino" in _versions()) == openvino_available()
+
+
 @pytest.mark.skipif(not openvino_available(), reason="openvino not installed (pip install dbvio-runtime[openvino])")
 def test_auto_backend_measures_openvino_too(lowered_int8, tmp_path):
     odo = Odometer.from_dir(lowered_int8, options=_opts(tmp_path))
