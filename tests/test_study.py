@@ -50,6 +50,20 @@ def test_study_json_schema_and_tables(study):
     md = (out / "study.md").read_text()
     assert "| ✗ | ✓ | ✗ |" in md and "| ✓ | ✓ | ✓ |" in md and "ATE SE(3) (m)" in md and " ± " in md
     assert (out / "plots" / "rows_t_rel_r_rel.png").stat().st_size > 5000
+    # the frame-to-frame rotation diagnostic: seed 0's trajectories against the held-out ground truth
+    rot = doc["rotation_per_step"]
+    gt = dict(np.load(out / "held_out_ground_truth.npz"))
+    est = dict(np.load(out / "rows" / "full" / "trajectories.npz"))
+    from dbvio_train.eval.ate_rpe import relative_pose_error
+
+    errs = np.concatenate([relative_pose_error(T, est[n], delta=1).rot_errors_deg for n, T in gt.items()])
+    assert rot["rows"]["full"]["median_deg"] == pytest.approx(np.median(errs))
+    assert rot["rows"]["full"]["steps"] == rot["predict_no_rotation"]["steps"] == sum(len(T) - 1 for T in gt.values())
+    steps_deg = np.concatenate([np.degrees(np.arccos(np.clip((np.trace(T[:-1, :3, :3].transpose(0, 2, 1) @ T[1:, :3, :3],
+                                                                        axis1=1, axis2=2) - 1) / 2, -1, 1)))
+                                for T in gt.values()])
+    assert rot["predict_no_rotation"]["median_deg"] == pytest.approx(np.median(steps_deg), abs=1e-6)
+    assert "## Rotation per step (seed 0)" in md and "predicting no rotation" in md
 
 
 def test_rows_share_one_frontend_per_seed_and_keep_it_frozen(study):

@@ -103,6 +103,51 @@ def per_sequence_table(rows: dict[str, dict]) -> str:
     return results_table_markdown(results) if results else ""
 
 
+def _seed0_trajectories(runner, key: str) -> dict[str, np.ndarray]:
+    f = runner.out / "rows" / key / "trajectories.npz"
+    if not f.is_file():
+        return {}
+    with np.load(f) as z:
+        return {n: z[n] for n in z.files}
+
+
+def rotation_per_step(runner, rows: dict[str, dict]) -> dict[str, Any]:
+    """Frame-to-frame rotation error (RPE, 1 frame, deg) of each row's seed-0 run, pooled over the
+    held-out sequences, beside what predicting no rotation at all scores (the ground truth's own
+    step rotation).  Why: r_rel integrates these errors over 100-800 m; a row whose median step
+    error is that of predicting no rotation has not learned the small rotations of straight driving,
+    whatever its r_rel."""
+    from dbvio_train.eval.ate_rpe import error_statistics, relative_pose_error
+
+    gt = runner.data.held_out_ground_truth()
+
+    def stats(errors: list[np.ndarray]) -> dict[str, float]:
+        st = error_statistics(np.concatenate(errors))
+        return {"median_deg": st.median, "rmse_deg": st.rmse, "steps": st.num}
+
+    no_rot = []
+    for T in gt.values():
+        T0 = T.copy()
+        T0[:, :3, :3] = np.eye(3)
+        no_rot.append(relative_pose_error(T, T0, delta=1).rot_errors_deg)
+    out: dict[str, Any] = {"predict_no_rotation": stats(no_rot), "rows": {}}
+    for key, row in rows.items():
+        est = _seed0_trajectories(runner, row.get("same_as") or key)
+        errs = [relative_pose_error(T, est[n], delta=1).rot_errors_deg for n, T in gt.items() if n in est]
+        if errs and len(errs) == len(gt):
+            out["rows"][key] = stats(errs)
+    return out
+
+
+def rotation_table(rot: dict[str, Any], rows: dict[str, dict]) -> str:
+    lines = ["| Method | key | median (deg) | RMSE (deg) |", "|---|---|---:|---:|"]
+    ref = rot["predict_no_rotation"]
+    lines.append(f"| predicting no rotation (reference) | – | {ref['median_deg']:.4f} | {ref['rmse_deg']:.4f} |")
+    for k, v in rot["rows"].items():
+        lines.append(f"| {rows[k]['label']} | `{k}` | {v['median_deg']:.4f} | {v['rmse_deg']:.4f} |")
+    return "\n".join(lines) + "\n"
+
+
 def _plots(runner, rows: dict[str, dict]) -> list[str]:
     """Bars of t_rel / r_rel with the seeds' spread, and top views of seed 0 on each held-out sequence."""
     import matplotlib
@@ -131,14 +176,9 @@ def _plots(runner, rows: dict[str, dict]) -> list[str]:
         fig.savefig(p, dpi=110)
         plt.close(fig)
         files.append(p)
+    seed0 = {k: _seed0_trajectories(runner, k) for k in rows}
     for name, T_gt in runner.data.held_out_ground_truth().items():
-        est = {}
-        for k in rows:
-            f = runner.out / "rows" / k / "trajectories.npz"
-            if f.is_file():
-                with np.load(f) as z:
-                    if name in z.files:
-                        est[k] = z[name]
+        est = {k: t[name] for k, t in seed0.items() if name in t}
         if est:
             files.append(plot_trajectories_top_view(out / f"{name}_top_view.png", T_gt, est,
                                                     title=f"{name} (seed 0)"))
@@ -167,6 +207,7 @@ def write_report(runner, chosen: list[Row], runs: dict[str, list[dict]], seeds: 
         "wall_s_this_invocation": wall_s, "data_build_s": runner.data.build_s,
         "environment": environment(), "command": "dbvio-study " + " ".join(argv), "rows": rows,
     }
+    doc["rotation_per_step"] = rotation_per_step(runner, rows)
     doc["plots"] = _plots(runner, rows)
     write_json_atomic(runner.out / "study.json", doc)
     (runner.out / "study.md").write_text(markdown(doc, preset.paper_table))
@@ -202,5 +243,10 @@ def markdown(doc: dict[str, Any], paper_table: tuple[str, ...]) -> str:
         "",
         per_sequence_table(doc["rows"]),
     ]
+    if doc.get("rotation_per_step", {}).get("rows"):
+        lines += ["## Rotation per step (seed 0)", "",
+                  "Frame-to-frame rotation error (RPE over 1 frame) pooled over the held-out sequences, beside "
+                  "predicting no rotation (the ground truth's own step rotation): r_rel integrates these errors.", "",
+                  rotation_table(doc["rotation_per_step"], doc["rows"])]
     lines += [f"![{Path(p).stem}]({p})" for p in doc.get("plots", [])]
     return "\n".join(lines) + "\n"
