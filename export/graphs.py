@@ -78,6 +78,11 @@ def build_pieces(model: DBVIO, decoder: str | None = None, batch: int = 2, seed:
     """The graph pieces of ``model`` (eval mode) in execution order."""
     model.eval()
     cfg = model.cfg
+    if getattr(cfg, "age_frame", "carried") != "carried":
+        from dbvio_runtime.errors import ExportError
+
+        raise ExportError(f"ModelConfig.age_frame={cfg.age_frame!r} cannot be exported: the runtime integrates the "
+                            "AGE attitude carried along the sequence ('carried'); 'window' is a study diagnostic")
     d = model._decoder(decoder)
     g = torch.Generator().manual_seed(seed)
 

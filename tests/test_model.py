@@ -226,7 +226,7 @@ def test_rotation_prior_matches_the_runtime_numpy_definition():
     import numpy as np
 
     from dbvio_runtime.imu import AttitudeIntegrator, age_relative_rotation
-    from dbvio_runtime.geometry import so3_exp, so3_log
+    from dbvio_runtime.geometry import so3_exp
 
     rng = np.random.default_rng(0)
     integ = AttitudeIntegrator(so3_exp(rng.normal(size=3)), so3_exp(np.array([0.0, 0.0, 3.1])))  # near pi
@@ -273,3 +273,40 @@ def test_rotation_branch_starts_at_the_age_prior():
     torch.testing.assert_close(out[:, :3], model.rotation_prior(phi))
     off = DBVIO(cfg.replace(age_rotation_prior=False))
     assert not off.branch_rot.rotation_residual and model.branch_rot.rotation_residual
+
+
+def test_window_age_frame_is_the_attitude_integrated_from_each_window_start():
+    """``age_frame="window"``: the AGE encoder reads each window's attitude from identity at its first sample --
+    the same numbers the runtime's NumPy AGE gives with R_0 = I -- so a rotated start changes nothing."""
+    import numpy as np
+
+    from dbvio_runtime.geometry import so3_exp
+    from dbvio_runtime.imu import AttitudeIntegrator, integrate_attitude
+
+    rng = np.random.default_rng(1)
+    R_bc = so3_exp(rng.normal(size=3))
+    w = np.column_stack([np.linspace(0, 0.1, 11), rng.normal(size=(11, 3)), rng.normal(size=(11, 3)) + [0, 0, 9.8]])
+    starts = (so3_exp(np.array([0.0, 0.0, 3.1])), so3_exp(rng.normal(size=3)))  # near pi and anywhere
+    phis = [AttitudeIntegrator(R_bc, R0).step(w) for R0 in starts]
+    want = integrate_attitude(np.eye(3), w[:, 1:4], w[:, 0], R_bc).phi
+    for phi in phis:
+        got = DBVIO.window_attitude(torch.from_numpy(phi)[None]).numpy()[0]
+        np.testing.assert_allclose(got, want, atol=1e-9)
+    model = DBVIO(tiny(age_frame="window")).eval()
+    imu = torch.from_numpy(w[None, :, 1:]).float()
+    a, b = (model.encode_age(imu, torch.from_numpy(p)[None].float()) for p in phis)
+    torch.testing.assert_close(a, b, rtol=0, atol=1e-5)
+    carried = DBVIO(tiny()).eval()
+    carried.load_state_dict(model.state_dict())
+    assert (carried.encode_age(imu, torch.from_numpy(phis[0])[None].float())
+            - carried.encode_age(imu, torch.from_numpy(phis[1])[None].float())).abs().max() > 1e-3
+    with pytest.raises(InputError, match="age_frame"):
+        ModelConfig(age_frame="sequence")
+
+
+def test_a_window_age_model_is_refused_by_the_export():
+    from dbvio_runtime.errors import ExportError
+    from export.graphs import build_pieces
+
+    with pytest.raises(ExportError, match="age_frame"):
+        build_pieces(DBVIO(tiny(age_frame="window")))

@@ -17,6 +17,8 @@ from dbvio_runtime.preprocess import DepthNormalisation
 
 #: how a branch joins the visual and inertial features (``ModelConfig.fusion``)
 FUSIONS = ("cmf", "concat")
+#: the frame of the AGE attitude the AGE encoder reads (``ModelConfig.age_frame``)
+AGE_FRAMES = ("carried", "window")
 #: what turns the encoder map(s) into f_v (``ModelConfig.visual_head``)
 VISUAL_HEADS = ("fused", "linear")
 
@@ -51,6 +53,13 @@ class ModelConfig:
             fusion, :mod:`.cmf`) or ``"concat"`` (plain concatenation, VS-VIO's ``fuse_method='cat'``).
         visual_head: ``"fused"`` (the VFM's 1x1 + 3x3 convolutions, then flatten + linear) or
             ``"linear"`` (flatten + linear on the encoder map alone, VS-VIO's ``visual_head``; no DGF).
+        age_frame: the frame of the AGE attitude ``phi`` the AGE encoder reads: ``"carried"`` (the
+            attitude carried along the sequence from ``R_0`` = the start's gravity-aligned attitude,
+            as the runtime integrates it) or ``"window"`` (each window's attitude relative to its
+            first sample, ``log(exp(phi_0)^T exp(phi_k))``: the paper's ``R_0`` read as the window's
+            start).  ``"window"`` is a study diagnostic (row ``full_window_age``): the encoder then
+            never sees the absolute heading; the runtime integrates the carried one, so the export
+            refuses it.
         predict_uncertainty: each branch head also predicts a per-step diagonal log-variance of
             its outputs (``Branch.logvar_head``), trained by the Gaussian NLL beside the paper's
             loss (:func:`dbvio_train.losses.gaussian_nll`) -- dbvio's addition for downstream
@@ -80,6 +89,7 @@ class ModelConfig:
     rotation_prior_without_age: bool = False
     fusion: str = "cmf"
     visual_head: str = "fused"
+    age_frame: str = "carried"
 
     def __post_init__(self) -> None:
         for name in ("height", "width", "imu_samples", "visual_dim", "imu_dim", "cmf_dim", "cmf_heads",
@@ -93,6 +103,8 @@ class ModelConfig:
                 raise InputError(f"ModelConfig.{name} must be a bool, got {getattr(self, name)!r}")
         if self.fusion not in FUSIONS:
             raise InputError(f"ModelConfig.fusion must be one of {FUSIONS}, got {self.fusion!r}")
+        if self.age_frame not in AGE_FRAMES:
+            raise InputError(f"ModelConfig.age_frame must be one of {AGE_FRAMES}, got {self.age_frame!r}")
         if self.visual_head not in VISUAL_HEADS:
             raise InputError(f"ModelConfig.visual_head must be one of {VISUAL_HEADS}, got {self.visual_head!r}")
         if self.visual_head == "linear" and self.use_dgf:

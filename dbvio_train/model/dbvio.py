@@ -154,7 +154,20 @@ class DBVIO(nn.Module):
             raise InputError("phi (AGE attitude, (B, k+1, 3)) is required: this model uses AGE (use_age=True)")
         if phi.shape[:-1] != imu.shape[:-1] or phi.shape[-1] != 3:
             raise InputError(f"phi: expected {tuple(imu.shape[:-1]) + (3,)}, got {tuple(phi.shape)}")
+        if self.cfg.age_frame == "window":
+            phi = self.window_attitude(phi)
         return self.inertial_age(torch.cat([imu, phi], -1))
+
+    @staticmethod
+    def window_attitude(phi: Tensor) -> Tensor:
+        """``phi (B,k+1,3) -> (B,k+1,3)``: each sample's attitude in the window's first,
+        ``log(exp(phi_0)^T exp(phi_k))`` (``ModelConfig.age_frame="window"``), float32 outside autocast
+        as :meth:`rotation_prior`."""
+        with torch.autocast(device_type=phi.device.type, enabled=False):
+            p = phi if phi.dtype == torch.float64 else phi.float()
+            R = so3_exp(p)
+            rel = so3_log(R[:, :1].transpose(-1, -2) @ R)
+        return rel.to(phi.dtype)
 
     def initial_state(self, batch: int, decoder: str | None = None) -> State:
         """Zero state: ``(h_r, c_r, h_t, c_t)`` for "dual", ``(h, c)`` for "single", each (layers, B, hidden)."""

@@ -89,6 +89,10 @@ ROWS: dict[str, Row] = {r.key: r for r in (
     _learned("full", "DB-VIO (DB + DGF + AGE)", True, True, True),
     _learned("full_prior", "DB-VIO + AGE rotation prior", True, True, True, prior=True),
     _learned("none_prior", "w/o DB, DGF, AGE + AGE rotation prior", False, False, False, prior=True),
+    # diagnostic (not a paper row): the AGE encoder reads each window's attitude relative to its first sample,
+    # not the attitude carried from the sequence start (ModelConfig.age_frame), on the same front-end as `full`
+    Row("full_window_age", "DB-VIO, AGE attitude relative to each window", "learned",
+        {"use_db": True, "use_dgf": True, "use_age": True, "age_rotation_prior": False, "age_frame": "window"}),
     _learned("full_depth_gt", "DB-VIO, rendered depth", True, True, True, same_as="full"),
     _learned("full_depth_mono", "DB-VIO, monocular-like depth", True, True, True, depth="mono"),
     _learned("full_depth_stereo", "DB-VIO, stereo depth", True, True, True, depth="stereo"),
