@@ -78,7 +78,7 @@ def build_pieces(model: DBVIO, decoder: str | None = None, batch: int = 2, seed:
     """The graph pieces of ``model`` (eval mode) in execution order."""
     model.eval()
     cfg = model.cfg
-    if getattr(cfg, "age_frame", "carried") != "carried":
+    if cfg.age_frame != "carried":
         from dbvio_runtime.errors import ExportError
 
         raise ExportError(f"ModelConfig.age_frame={cfg.age_frame!r} cannot be exported: the runtime integrates the "

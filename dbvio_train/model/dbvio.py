@@ -107,10 +107,7 @@ class DBVIO(nn.Module):
         """
         if phi is None:
             raise InputError("phi (AGE attitude, (B, k+1, 3)) is required for the AGE rotation prior")
-        with torch.autocast(device_type=phi.device.type, enabled=False):
-            p = phi if phi.dtype == torch.float64 else phi.float()
-            R0, R1 = so3_exp(p[:, 0]), so3_exp(p[:, -1])
-            return so3_log(R0.transpose(-1, -2) @ R1)
+        return self.window_attitude(phi[:, [0, -1]])[:, -1]
 
     @property
     def uses_raw_inertial(self) -> bool:
@@ -161,13 +158,12 @@ class DBVIO(nn.Module):
     @staticmethod
     def window_attitude(phi: Tensor) -> Tensor:
         """``phi (B,k+1,3) -> (B,k+1,3)``: each sample's attitude in the window's first,
-        ``log(exp(phi_0)^T exp(phi_k))`` (``ModelConfig.age_frame="window"``), float32 outside autocast
-        as :meth:`rotation_prior`."""
+        ``log(exp(phi_0)^T exp(phi_k))`` (``ModelConfig.age_frame="window"``; its last sample is
+        :meth:`rotation_prior`), at least float32 and outside autocast (see there)."""
         with torch.autocast(device_type=phi.device.type, enabled=False):
             p = phi if phi.dtype == torch.float64 else phi.float()
             R = so3_exp(p)
-            rel = so3_log(R[:, :1].transpose(-1, -2) @ R)
-        return rel.to(phi.dtype)
+            return so3_log(R[:, :1].transpose(-1, -2) @ R)
 
     def initial_state(self, batch: int, decoder: str | None = None) -> State:
         """Zero state: ``(h_r, c_r, h_t, c_t)`` for "dual", ``(h, c)`` for "single", each (layers, B, hidden)."""
