@@ -306,7 +306,7 @@ def test_window_age_frame_is_the_attitude_integrated_from_each_window_start():
 
 def test_a_window_age_model_is_refused_by_the_export():
     from dbvio_runtime.errors import ExportError
-    from export.graphs import build_pieces
+    from dbvio_export.graphs import build_pieces
 
     with pytest.raises(ExportError, match="age_frame"):
         build_pieces(DBVIO(tiny(age_frame="window")))
