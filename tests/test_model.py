@@ -310,3 +310,24 @@ def test_a_window_age_model_is_refused_by_the_export():
 
     with pytest.raises(ExportError, match="age_frame"):
         build_pieces(DBVIO(tiny(age_frame="window")))
+
+
+def test_age_encoder_warm_started_from_the_raw_one_computes_the_raw_encoding_for_any_attitude():
+    """``init_age_from_raw`` is function-preserving (f_i == f~_i whatever phi is), and training can still
+    reach the attitude inputs: their first-layer weights start at zero but get gradients."""
+    cfg = tiny(use_db=True, use_dgf=False, use_age=True)
+    torch.manual_seed(0)
+    model = DBVIO(cfg).eval()
+    _, _, imu, phi = window(cfg)
+    imu, phi = imu[:, 0], phi[:, 0]
+    assert not torch.allclose(model.encode_age(imu, phi), model.inertial_raw(imu))  # fresh: another function
+    model.init_age_from_raw()
+    raw = model.inertial_raw(imu)
+    for attitude in (phi, torch.zeros_like(phi), 3.0 * phi):
+        torch.testing.assert_close(model.encode_age(imu, attitude), raw, rtol=0, atol=0)
+    first = model.inertial_age.conv[0].weight
+    assert torch.count_nonzero(first[:, 6:]) == 0
+    model.encode_age(imu, phi).square().sum().backward()
+    assert first.grad[:, 6:].abs().max() > 0
+    with pytest.raises(InputError, match="no AGE encoder"):
+        DBVIO(tiny(use_age=False)).init_age_from_raw()

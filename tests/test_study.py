@@ -23,7 +23,7 @@ METRICS = ("t_rel_pct", "r_rel_deg_per_km", "ate_rmse_m", "ate_se3_rmse_m")
 def study(tmp_path_factory):
     out = tmp_path_factory.mktemp("study")
     torch.set_num_threads(1)
-    doc = run_study(get_preset("tiny"), out, seeds=2, rows=["dgf", "full", "rgbd_pnp", "imu_dead_reckoning"],
+    doc = run_study(get_preset("tiny"), out, seeds=2, rows=["dgf", "full", "full_age_warm", "rgbd_pnp", "imu_dead_reckoning"],
                     budget=BUDGETS["tiny"], progress=False)
     return out, doc
 
@@ -32,8 +32,8 @@ def test_study_json_schema_and_tables(study):
     out, doc = study
     assert json.loads((out / "study.json").read_text()) == json.loads(json.dumps(doc))
     assert doc["preset"] == "tiny" and doc["seeds"] == 2 and doc["commit"]
-    assert list(doc["rows"]) == ["dgf", "full", "rgbd_pnp", "imu_dead_reckoning"]
-    for key in ("dgf", "full"):
+    assert list(doc["rows"]) == ["dgf", "full", "full_age_warm", "rgbd_pnp", "imu_dead_reckoning"]
+    for key in ("dgf", "full", "full_age_warm"):
         row = doc["rows"][key]
         for m in METRICS:
             s = row[m]
@@ -81,6 +81,14 @@ def test_rows_share_one_frontend_per_seed_and_keep_it_frozen(study):
             for k, v in ck["model"].items():
                 if k.startswith(("rgb_encoder.", "depth_encoder.", "visual_fusion.")):
                     assert torch.equal(v, fe_model[k]), (key, k)
+        # the warm-started AGE row: its AGE encoder began as the front-end's raw encoder, attitude inputs at zero
+        warm = load_checkpoint_dict(out / "rows" / "full_age_warm" / f"seed{seed}" / "checkpoints" / "final.pt")
+        cold = load_checkpoint_dict(out / "rows" / "full" / f"seed{seed}" / "checkpoints" / "final.pt")
+        assert [st["age_init"] for st in warm["train_config"]["stages"]] == ["from_raw"]
+        assert [st["age_init"] for st in cold["train_config"]["stages"]] == ["keep"]
+        w = "inertial_age.conv.0.weight"
+        assert warm["model"][w][:, 6:].abs().max() < 1e-2 < cold["model"][w][:, 6:].abs().max()
+        assert (warm["model"][w][:, :6] - fe_model["inertial_raw.conv.0.weight"]).abs().max() < 1e-2
 
 
 def test_resume_reads_finished_rows_back(study, monkeypatch):

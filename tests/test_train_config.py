@@ -152,3 +152,17 @@ def test_precision_on_cuda_is_bf16_where_supported_else_fp16(monkeypatch):
     assert resolve_precision("fp32", "cuda") == "fp32"
     with pytest.raises(ConfigError, match="needs CUDA"):
         resolve_precision("fp16", "cpu")
+
+
+def test_stage_age_init_is_checked_against_its_choices_and_the_model():
+    d = load_config(CONFIGS / "demo.toml").to_dict()
+    d["stages"][1]["age_init"] = "from_raw"
+    d["model"]["use_age"] = True
+    assert TrainConfig.from_dict(d).stages[1].age_init == "from_raw"
+    d["stages"][1]["age_init"] = "copy"
+    with pytest.raises(ConfigError, match="age_init"):
+        TrainConfig.from_dict(d).validate()
+    d["stages"][1]["age_init"] = "from_raw"
+    d["model"]["use_age"] = False
+    with pytest.raises(ConfigError, match="needs a model with AGE"):
+        TrainConfig.from_dict(d).validate()

@@ -245,3 +245,26 @@ def test_fit_to_budget_probes_each_stage_and_shortens_only_when_needed(cfg, sequ
     short, plan = fit_to_budget(big, sequences, budget_s=probe.predicted_s / 4, probe_steps=2)
     assert plan.step_scale < 1.0
     assert short.stages[0].steps_per_epoch < 40
+
+
+@pytest.mark.slow
+def test_age_init_from_raw_starts_the_stage_at_the_raw_encoder_once_and_resumes_exactly(sequences, tmp_path):
+    """``age_init = "from_raw"``: at its start the AGE stage copies the trained raw inertial encoder into the
+    AGE encoder (attitude inputs at zero weight); a resume inside the stage keeps its own weights (the same
+    curve as a straight run), one that starts at the stage boundary applies it there."""
+    raw = tiny_raw()
+    raw["stages"][1]["age_init"] = "from_raw"
+    cfg = TrainConfig.from_dict(raw)
+    ref = train(cfg, tmp_path / "ref", sequences, progress=False)
+    model, _ = load_checkpoint(ref.checkpoint_path)
+    age, raw_enc = model.inertial_age.conv[0].weight.detach(), model.inertial_raw.conv[0].weight.detach()
+    # two Adam steps at lr <= 1e-3 move each weight by about 1.1e-3 at most from where the stage put it
+    assert (age[:, :6] - raw_enc).abs().max() < 2.5e-3 and age[:, 6:].abs().max() < 2.5e-3
+    fresh, _ = load_checkpoint(tmp_path / "ref" / "checkpoints" / "stage_frontend.pt")  # stage 1 leaves AGE alone
+    assert (fresh.inertial_age.conv[0].weight.detach()[:, :6] - raw_enc).abs().max() > 1e-2
+    for stop in (2, 3):  # at the stage boundary; inside the AGE stage
+        cut = tmp_path / f"cut{stop}"
+        train(cfg, cut, sequences, progress=False, stop_after_steps=stop)
+        again = train(cfg, cut, sequences, progress=False, resume=True)
+        np.testing.assert_allclose([r["loss"] for r in again.history], [r["loss"] for r in ref.history],
+                                   rtol=1e-6, atol=0)

@@ -165,6 +165,27 @@ class DBVIO(nn.Module):
             R = so3_exp(p)
             return so3_log(R[:, :1].transpose(-1, -2) @ R)
 
+    @torch.no_grad()
+    def init_age_from_raw(self) -> None:
+        """Start the AGE encoder as a copy of the raw inertial encoder, its attitude inputs at zero weight.
+
+        Why: a frozen-front-end stage reuses the trained f~_i encoder, but a fresh AGE encoder starts
+        from scratch there, so an AGE row is handicapped against a no-AGE row of the same steps.  After
+        this call ``encode_age(imu, phi) == inertial_raw(imu)`` for every ``phi`` (function-preserving);
+        the attitude columns of the first convolution still get gradients, so training can use them
+        (``StageConfig.age_init = "from_raw"``).
+        """
+        if self.inertial_age is None:
+            raise InputError("init_age_from_raw: this model has no AGE encoder (use_age=False)")
+        raw, age = self.inertial_raw.state_dict(), self.inertial_age.state_dict()
+        first = "conv.0.weight"  # (out, in_ch, kernel): the only tensor whose shape differs (6 vs 9 inputs)
+        for key, value in raw.items():
+            if key == first:
+                age[key].zero_()
+                age[key][:, : value.shape[1]].copy_(value)
+            else:
+                age[key].copy_(value)
+
     def initial_state(self, batch: int, decoder: str | None = None) -> State:
         """Zero state: ``(h_r, c_r, h_t, c_t)`` for "dual", ``(h, c)`` for "single", each (layers, B, hidden)."""
         d = self._decoder(decoder)

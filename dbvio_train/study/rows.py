@@ -51,6 +51,9 @@ class Row:
     same_as: str | None = None
     #: the classical peer's name in dbvio_train.peers.registry (kind "peer")
     peer: str | None = None
+    #: the AGE encoder at the row stage's start (``StageConfig.age_init``): ``"keep"`` fresh, as the paper's
+    #: rows; ``"from_raw"`` a copy of the frozen stage-1 raw inertial encoder (attitude inputs at zero weight)
+    age_init: str = "keep"
 
     @property
     def switches(self) -> tuple[bool, bool, bool]:
@@ -93,6 +96,10 @@ ROWS: dict[str, Row] = {r.key: r for r in (
     # not the attitude carried from the sequence start (ModelConfig.age_frame), on the same front-end as `full`
     Row("full_window_age", "DB-VIO, AGE attitude relative to each window", "learned",
         {"use_db": True, "use_dgf": True, "use_age": True, "age_rotation_prior": False, "age_frame": "window"}),
+    # diagnostic (not a paper row): the AGE encoder starts as the trained stage-1 raw inertial encoder (its attitude
+    # inputs at zero weight) instead of from scratch, so it is not handicapped against the no-AGE rows
+    _learned("full_age_warm", "DB-VIO, AGE encoder warm-started from the raw one", True, True, True,
+             age_init="from_raw"),
     _learned("full_depth_gt", "DB-VIO, rendered depth", True, True, True, same_as="full"),
     _learned("full_depth_mono", "DB-VIO, monocular-like depth", True, True, True, depth="mono"),
     _learned("full_depth_stereo", "DB-VIO, stereo depth", True, True, True, depth="stereo"),

@@ -26,6 +26,7 @@ DEVICES = ("cpu", "cuda")
 #: mixed precision: ``auto`` = bf16 autocast only where the device computes bf16 natively
 #: (CPU: ``amx_bf16``/``avx512_bf16``; CUDA: ``torch.cuda.is_bf16_supported()``), else fp32
 AMP_MODES = ("auto", "bf16", "fp16", "fp32")
+AGE_INITS = ("keep", "from_raw")
 #: validation metrics the best checkpoint can be kept by (lower is better)
 BEST_METRICS = ("t_rel", "r_rel", "ate")
 
@@ -105,8 +106,15 @@ class StageConfig:
     #: mixed precision of this stage (one of :data:`AMP_MODES`; None: the config's ``amp``).  bf16
     #: pays where the backward runs through the encoders; a frozen-front-end stage can be faster in fp32
     amp: str | None = None
+    #: the AGE encoder at the start of this stage (one of :data:`AGE_INITS`): ``"keep"`` as it is (fresh
+    #: from the model's initialisation if no earlier stage trained it), ``"from_raw"`` a copy of the raw
+    #: inertial encoder with the attitude inputs at zero weight (:meth:`DBVIO.init_age_from_raw`), so an
+    #: AGE stage on a trained front-end starts where the no-AGE model is; applied once, when the stage
+    #: starts (never on a resume inside it)
+    age_init: str = "keep"
 
     def validate(self, where: str) -> None:
+        _choice(self.age_init, AGE_INITS, f"{where}.age_init")
         if self.amp is not None:
             _choice(self.amp, AMP_MODES, f"{where}.amp")
         if not self.name or not self.name.replace("_", "").replace("-", "").isalnum():
@@ -180,7 +188,7 @@ class TrainConfig:
         self.data.validate(f"{where}.data")
         preset = self.model.get("preset", "small")
         _choice(preset, MODEL_PRESETS, f"{where}.model.preset")
-        self.model_config(where)  # unknown model keys / bad values fail at load time too
+        mcfg = self.model_config(where)  # unknown model keys / bad values fail at load time too
         if not self.stages:
             raise ConfigError(f"{where}.stages is empty")
         names = [s.name for s in self.stages]
@@ -188,6 +196,9 @@ class TrainConfig:
             raise ConfigError(f"{where}.stages: duplicate stage names {names}")
         for i, s in enumerate(self.stages):
             s.validate(f"{where}.stages[{i}]")
+            if s.age_init == "from_raw" and not mcfg.use_age:
+                raise ConfigError(f"{where}.stages[{i}].age_init = 'from_raw' needs a model with AGE "
+                                  "(model.use_age = true)")
         _choice(self.device, DEVICES, f"{where}.device")
         _choice(self.amp, AMP_MODES, f"{where}.amp")
         _positive(self.batch_size, f"{where}.batch_size")

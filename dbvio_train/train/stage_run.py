@@ -173,6 +173,9 @@ def prepare_stage(run: TrainingRun, start: Position, step: int, meta: Mapping[st
     ctx, cfg, model = run.ctx, run.cfg, run.model
     index = start.stage
     stage = cfg.stages[index]
+    own_state = resume is not None and int(resume["optimizer_stage"]) == index
+    if stage.age_init == "from_raw" and not own_state and start.epoch == 0 and start.batch == 0:
+        model.init_age_from_raw()  # once, at the stage's start; a resume inside the stage has its own weights
     model.freeze_frontend(stage.freeze_frontend)
     params = apply_stage(model, stage)
     net: nn.Module = model
@@ -187,7 +190,6 @@ def prepare_stage(run: TrainingRun, start: Position, step: int, meta: Mapping[st
     steps_per_epoch = min(full_steps, stage.steps_per_epoch) if stage.steps_per_epoch else full_steps
     optimizer = make_optimizer(params, stage)
     scheduler = make_scheduler(optimizer, stage, steps_per_epoch)
-    own_state = resume is not None and int(resume["optimizer_stage"]) == index
     if own_state:
         optimizer.load_state_dict(resume["optimizer"])
         scheduler.load_state_dict(resume["scheduler"])
