@@ -143,6 +143,12 @@ def test_rows_and_budgets():
     assert ROWS["none_prior"].model_overrides()["rotation_prior_without_age"] is True
     assert ROWS["full"].model_overrides()["age_rotation_prior"] is False  # the paper's network
     assert ROWS["full_depth_mono"].frontend == "dgf_mono" and ROWS["none"].frontend == "rgb"
+    # the prior rows on deployment depth share the depth rows' front-ends; only the prior differs from them
+    for src in ("mono", "stereo"):
+        prior, plain = ROWS[f"full_prior_depth_{src}"], ROWS[f"full_depth_{src}"]
+        assert prior.frontend == plain.frontend == f"dgf_{src}"
+        assert {k: v for k, v in prior.model_overrides().items() if plain.model_overrides()[k] != v} == \
+            {"age_rotation_prior": True}
     assert ROWS["vsvio"].frontend is None
     s1, s2 = get_preset("car").stages(BUDGETS["study"])
     assert s1.epochs * s1.steps_per_epoch >= 1200 and s2.epochs * s2.steps_per_epoch >= 600

@@ -111,12 +111,12 @@ def _seed0_trajectories(runner, key: str) -> dict[str, np.ndarray]:
         return {n: z[n] for n in z.files}
 
 
-def rotation_per_step(runner, rows: dict[str, dict]) -> dict[str, Any]:
+def rotation_per_step(runner, rows: dict[str, dict], seed0: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
     """Frame-to-frame rotation error (RPE, 1 frame, deg) of each row's seed-0 run, pooled over the
     held-out sequences, beside what predicting no rotation at all scores (the ground truth's own
     step rotation).  Why: r_rel integrates these errors over 100-800 m; a row whose median step
     error is that of predicting no rotation has not learned the small rotations of straight driving,
-    whatever its r_rel."""
+    whatever its r_rel.  ``seed0``: each row's seed-0 trajectories (:func:`_seed0_trajectories`)."""
     from dbvio_train.eval.ate_rpe import error_statistics, relative_pose_error
 
     gt = runner.data.held_out_ground_truth()
@@ -131,8 +131,7 @@ def rotation_per_step(runner, rows: dict[str, dict]) -> dict[str, Any]:
         T0[:, :3, :3] = np.eye(3)
         no_rot.append(relative_pose_error(T, T0, delta=1).rot_errors_deg)
     out: dict[str, Any] = {"predict_no_rotation": stats(no_rot), "rows": {}}
-    for key, row in rows.items():
-        est = _seed0_trajectories(runner, row.get("same_as") or key)
+    for key, est in seed0.items():
         errs = [relative_pose_error(T, est[n], delta=1).rot_errors_deg for n, T in gt.items() if n in est]
         if errs and len(errs) == len(gt):
             out["rows"][key] = stats(errs)
@@ -148,7 +147,7 @@ def rotation_table(rot: dict[str, Any], rows: dict[str, dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _plots(runner, rows: dict[str, dict]) -> list[str]:
+def _plots(runner, rows: dict[str, dict], seed0: dict[str, dict[str, np.ndarray]]) -> list[str]:
     """Bars of t_rel / r_rel with the seeds' spread, and top views of seed 0 on each held-out sequence."""
     import matplotlib
 
@@ -176,9 +175,9 @@ def _plots(runner, rows: dict[str, dict]) -> list[str]:
         fig.savefig(p, dpi=110)
         plt.close(fig)
         files.append(p)
-    seed0 = {k: _seed0_trajectories(runner, k) for k in rows}
+    own = {k: t for k, t in seed0.items() if not rows[k].get("same_as")}  # a row that is another's runs: drawn once
     for name, T_gt in runner.data.held_out_ground_truth().items():
-        est = {k: t[name] for k, t in seed0.items() if name in t}
+        est = {k: t[name] for k, t in own.items() if name in t}
         if est:
             files.append(plot_trajectories_top_view(out / f"{name}_top_view.png", T_gt, est,
                                                     title=f"{name} (seed 0)"))
@@ -207,8 +206,9 @@ def write_report(runner, chosen: list[Row], runs: dict[str, list[dict]], seeds: 
         "wall_s_this_invocation": wall_s, "data_build_s": runner.data.build_s,
         "environment": environment(), "command": "dbvio-study " + " ".join(argv), "rows": rows,
     }
-    doc["rotation_per_step"] = rotation_per_step(runner, rows)
-    doc["plots"] = _plots(runner, rows)
+    seed0 = {k: _seed0_trajectories(runner, r.get("same_as") or k) for k, r in rows.items()}  # read once, for both
+    doc["rotation_per_step"] = rotation_per_step(runner, rows, seed0)
+    doc["plots"] = _plots(runner, rows, seed0)
     write_json_atomic(runner.out / "study.json", doc)
     (runner.out / "study.md").write_text(markdown(doc, preset.paper_table))
     return doc

@@ -103,6 +103,11 @@ ROWS: dict[str, Row] = {r.key: r for r in (
     _learned("full_depth_gt", "DB-VIO, rendered depth", True, True, True, same_as="full"),
     _learned("full_depth_mono", "DB-VIO, monocular-like depth", True, True, True, depth="mono"),
     _learned("full_depth_stereo", "DB-VIO, stereo depth", True, True, True, depth="stereo"),
+    # depth realism on the best learned row (beyond the paper): the rotation prior on, the same depth sources
+    _learned("full_prior_depth_mono", "DB-VIO + AGE prior, monocular-like depth", True, True, True, prior=True,
+             depth="mono"),
+    _learned("full_prior_depth_stereo", "DB-VIO + AGE prior, stereo depth", True, True, True, prior=True,
+             depth="stereo"),
     Row("vsvio", "VS-VIO (concat, one LSTM)", "vsvio"),
     Row("open3d_rgbd", "Open3D RGB-D odometry (hybrid)", "peer", depth="rendered", peer="open3d_rgbd"),
     Row("rgbd_pnp", "RGB-D features + PnP (OpenCV)", "peer", depth="rendered", peer="rgbd_pnp"),
