@@ -23,7 +23,8 @@ METRICS = ("t_rel_pct", "r_rel_deg_per_km", "ate_rmse_m", "ate_se3_rmse_m")
 def study(tmp_path_factory):
     out = tmp_path_factory.mktemp("study")
     torch.set_num_threads(1)
-    doc = run_study(get_preset("tiny"), out, seeds=2, rows=["dgf", "full", "full_age_warm", "rgbd_pnp", "imu_dead_reckoning"],
+    rows = ["dgf", "full", "full_age_warm", "full_age_warm_no_phi", "rgbd_pnp", "imu_dead_reckoning"]
+    doc = run_study(get_preset("tiny"), out, seeds=2, rows=rows,
                     budget=BUDGETS["tiny"], progress=False)
     return out, doc
 
@@ -32,7 +33,8 @@ def test_study_json_schema_and_tables(study):
     out, doc = study
     assert json.loads((out / "study.json").read_text()) == json.loads(json.dumps(doc))
     assert doc["preset"] == "tiny" and doc["seeds"] == 2 and doc["commit"]
-    assert list(doc["rows"]) == ["dgf", "full", "full_age_warm", "rgbd_pnp", "imu_dead_reckoning"]
+    assert list(doc["rows"]) == ["dgf", "full", "full_age_warm", "full_age_warm_no_phi", "rgbd_pnp",
+                                 "imu_dead_reckoning"]
     for key in ("dgf", "full", "full_age_warm"):
         row = doc["rows"][key]
         for m in METRICS:
@@ -89,6 +91,10 @@ def test_rows_share_one_frontend_per_seed_and_keep_it_frozen(study):
         w = "inertial_age.conv.0.weight"
         assert warm["model"][w][:, 6:].abs().max() < 1e-2 < cold["model"][w][:, 6:].abs().max()
         assert (warm["model"][w][:, :6] - fe_model["inertial_raw.conv.0.weight"]).abs().max() < 1e-2
+        # trained with the attitude zeroed, its attitude weights got no gradient: still exactly zero
+        no_phi = load_checkpoint_dict(out / "rows" / "full_age_warm_no_phi" / f"seed{seed}" / "checkpoints" / "final.pt")
+        assert [(st["age_init"], st["use_age"]) for st in no_phi["train_config"]["stages"]] == [("from_raw", False)]
+        assert torch.count_nonzero(no_phi["model"][w][:, 6:]) == 0
 
 
 def test_resume_reads_finished_rows_back(study, monkeypatch):

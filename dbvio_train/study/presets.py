@@ -145,7 +145,8 @@ def _mav_plan() -> Any:
 
 CAR_ROWS = ("none", "dgf", "db_dgf", "dgf_age", "full")
 MAV_ROWS = ("none", "db", "db_age", "age", "full")
-EXTRA_ROWS = ("full_prior", "none_prior", "full_window_age", "full_age_warm", "full_depth_gt", "full_depth_mono",
+EXTRA_ROWS = ("full_prior", "none_prior", "full_window_age", "full_age_warm",
+              "full_age_warm_no_phi", "full_depth_gt", "full_depth_mono",
               "full_depth_stereo", "full_prior_depth_mono", "full_prior_depth_stereo", "vsvio",
               "open3d_rgbd", "rgbd_pnp", "gtsam_vio", "imu_dead_reckoning")
 

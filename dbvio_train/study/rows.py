@@ -54,6 +54,10 @@ class Row:
     #: the AGE encoder at the row stage's start (``StageConfig.age_init``): ``"keep"`` fresh, as the paper's
     #: rows; ``"from_raw"`` a copy of the frozen stage-1 raw inertial encoder (attitude inputs at zero weight)
     age_init: str = "keep"
+    #: False: the row stage feeds zeros for the AGE attitude (``StageConfig.use_age = False``).  With
+    #: ``age_init = "from_raw"`` the attitude weights then get no gradient and stay exactly zero, so the
+    #: evaluation's real attitude reaches nothing: the row is the trainable warm AGE encoder without attitude
+    attitude_input: bool = True
 
     @property
     def switches(self) -> tuple[bool, bool, bool]:
@@ -100,6 +104,10 @@ ROWS: dict[str, Row] = {r.key: r for r in (
     # inputs at zero weight) instead of from scratch, so it is not handicapped against the no-AGE rows
     _learned("full_age_warm", "DB-VIO, AGE encoder warm-started from the raw one", True, True, True,
              age_init="from_raw"),
+    # diagnostic: as full_age_warm, trained with the attitude zeroed (so it never reaches the encoder): tells the
+    # attitude input apart from a trainable inertial encoder in the rotation branch
+    _learned("full_age_warm_no_phi", "DB-VIO, warm AGE encoder trained without the attitude", True, True, True,
+             age_init="from_raw", attitude_input=False),
     _learned("full_depth_gt", "DB-VIO, rendered depth", True, True, True, same_as="full"),
     _learned("full_depth_mono", "DB-VIO, monocular-like depth", True, True, True, depth="mono"),
     _learned("full_depth_stereo", "DB-VIO, stereo depth", True, True, True, depth="stereo"),

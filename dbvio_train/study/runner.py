@@ -209,7 +209,7 @@ class StudyRunner:
         fe_path, fe_info = self.frontend(row.frontend, row.depth, dgf, seed)
         overrides = row.model_overrides()
         stage = dataclasses.replace(self.row_stage, decoder="dual" if overrides["use_db"] else "single",
-                                    age_init=row.age_init)
+                                    age_init=row.age_init, use_age=row.attitude_input)
         cfg = _train_config(self.base, overrides, (stage,), seed, init_frontend=fe_path)
         self._log(f"row {row.key} seed {seed}: {self.budget.row_steps} decoder steps on front-end {row.frontend}")
         t = time.perf_counter()
