@@ -66,6 +66,17 @@ def test_study_json_schema_and_tables(study):
                                 for T in gt.values()])
     assert rot["predict_no_rotation"]["median_deg"] == pytest.approx(np.median(steps_deg), abs=1e-6)
     assert "## Rotation per step (seed 0)" in md and "predicting no rotation" in md
+    # the translation diagnostic: step lengths of seed 0 against the true ones
+    tr = doc["translation_per_step"]
+    true_steps = np.concatenate([np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1) for T in gt.values()])
+    est_steps = np.concatenate([np.linalg.norm(np.diff(est[n][:, :3, 3], axis=0), axis=1) for n in gt])
+    full = tr["rows"]["full"]
+    assert tr["predict_no_translation"]["median_error_m"] == pytest.approx(np.median(true_steps))
+    assert full["path_ratio"] == pytest.approx(est_steps.sum() / true_steps.sum())
+    assert full["speed_correlation"] == pytest.approx(np.corrcoef(est_steps, true_steps)[0, 1])
+    errs_t = np.concatenate([relative_pose_error(T, est[n], delta=1).trans_errors_m for n, T in gt.items()])
+    assert full["median_error_m"] == pytest.approx(np.median(errs_t))
+    assert "## Translation per step (seed 0)" in md and "predicting no translation" in md
 
 
 def test_rows_share_one_frontend_per_seed_and_keep_it_frozen(study):

@@ -138,6 +138,47 @@ def rotation_per_step(runner, rows: dict[str, dict], seed0: dict[str, dict[str, 
     return out
 
 
+def _step_lengths_m(T: np.ndarray) -> np.ndarray:
+    """``(N, 4, 4)`` poses -> ``(N-1,)`` length of each frame-to-frame relative translation (m)."""
+    rel = np.linalg.inv(T[:-1]) @ T[1:]
+    return np.linalg.norm(rel[:, :3, 3], axis=1)
+
+
+def translation_per_step(runner, rows: dict[str, dict], seed0: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
+    """Frame-to-frame translation of each row's seed-0 run, pooled over the held-out sequences: the RPE
+    (1 frame) translation error, the estimated path over the true one, and the correlation of the estimated
+    step lengths with the true ones, beside predicting no translation.  Why: a row that regresses to one
+    typical speed instead of measuring it (correlation near 0) can still score a moderate t_rel, most of
+    all in a room whose size bounds the error."""
+    from dbvio_train.eval.ate_rpe import relative_pose_error
+
+    gt = runner.data.held_out_ground_truth()
+    true_steps = np.concatenate([_step_lengths_m(T) for T in gt.values()])
+    out: dict[str, Any] = {"predict_no_translation": {"median_error_m": float(np.median(true_steps)),
+                                                      "path_ratio": 0.0, "speed_correlation": None,
+                                                      "steps": int(true_steps.size)}, "rows": {}}
+    for key, est in seed0.items():
+        if not est or any(n not in est for n in gt):
+            continue
+        errs = np.concatenate([relative_pose_error(T, est[n], delta=1).trans_errors_m for n, T in gt.items()])
+        steps = np.concatenate([_step_lengths_m(est[n]) for n in gt])
+        corr = float(np.corrcoef(steps, true_steps)[0, 1]) if steps.std() > 0 else 0.0
+        out["rows"][key] = {"median_error_m": float(np.median(errs)),
+                            "path_ratio": float(steps.sum() / true_steps.sum()), "speed_correlation": corr,
+                            "steps": int(steps.size)}
+    return out
+
+
+def translation_table(tr: dict[str, Any], rows: dict[str, dict]) -> str:
+    lines = ["| Method | key | median error (m) | path est / true | speed correlation |", "|---|---|---:|---:|---:|"]
+    ref = tr["predict_no_translation"]
+    lines.append(f"| predicting no translation (reference) | – | {ref['median_error_m']:.4f} | 0 | – |")
+    for k, v in tr["rows"].items():
+        lines.append(f"| {rows[k]['label']} | `{k}` | {v['median_error_m']:.4f} | {v['path_ratio']:.3f} | "
+                     f"{v['speed_correlation']:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
 def rotation_table(rot: dict[str, Any], rows: dict[str, dict]) -> str:
     lines = ["| Method | key | median (deg) | RMSE (deg) |", "|---|---|---:|---:|"]
     ref = rot["predict_no_rotation"]
@@ -208,6 +249,7 @@ def write_report(runner, chosen: list[Row], runs: dict[str, list[dict]], seeds: 
     }
     seed0 = {k: _seed0_trajectories(runner, r.get("same_as") or k) for k, r in rows.items()}  # read once, for both
     doc["rotation_per_step"] = rotation_per_step(runner, rows, seed0)
+    doc["translation_per_step"] = translation_per_step(runner, rows, seed0)
     doc["plots"] = _plots(runner, rows, seed0)
     write_json_atomic(runner.out / "study.json", doc)
     (runner.out / "study.md").write_text(markdown(doc, preset.paper_table))
@@ -248,5 +290,11 @@ def markdown(doc: dict[str, Any], paper_table: tuple[str, ...]) -> str:
                   "Frame-to-frame rotation error (RPE over 1 frame) pooled over the held-out sequences, beside "
                   "predicting no rotation (the ground truth's own step rotation): r_rel integrates these errors.", "",
                   rotation_table(doc["rotation_per_step"], doc["rows"])]
+    if doc.get("translation_per_step", {}).get("rows"):
+        lines += ["## Translation per step (seed 0)", "",
+                  "Frame-to-frame translation pooled over the held-out sequences: the RPE (1 frame) error, the "
+                  "estimated path over the true path, and the correlation of the estimated step lengths with the "
+                  "true ones (near 0: the row outputs a typical speed instead of measuring it).", "",
+                  translation_table(doc["translation_per_step"], doc["rows"])]
     lines += [f"![{Path(p).stem}]({p})" for p in doc.get("plots", [])]
     return "\n".join(lines) + "\n"
