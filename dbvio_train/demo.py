@@ -429,6 +429,30 @@ def _mav_targets(results: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def _per_step_results(gt: dict[str, np.ndarray], est: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
+    """Frame-to-frame rotation and translation of every method on the held-out set, beside predicting no
+    motion (:mod:`dbvio_train.eval.per_step`): whether a method measures each step or outputs a typical one."""
+    from dbvio_train.eval import per_step
+
+    return {"reference": {"rotation": per_step.no_rotation_reference(gt),
+                          "translation": per_step.no_translation_reference(gt)},
+            "methods": {m: {"rotation": per_step.rotation_per_step(gt, e),
+                            "translation": per_step.translation_per_step(gt, e)} for m, e in est.items()}}
+
+
+def _per_step_report(results: dict) -> list[str]:
+    from dbvio_train.eval.per_step import per_step_table
+
+    ps = results.get("per_step")
+    if not ps:
+        return []
+    rows = {METHOD_LABELS.get(m, m): v for m, v in ps["methods"].items()}
+    return ["## Per step (held-out set)", "",
+            "Frame-to-frame errors pooled over the held-out sequences: RPE (1 frame) rotation and translation, the "
+            "estimated over the true path, and the correlation of the estimated step lengths with the true ones "
+            "(near 0: a typical speed, not a measured one).", "", per_step_table(ps["reference"], rows), ""]
+
+
 def _write_trajectories(out: Path, name: str, times_s: np.ndarray, T: np.ndarray) -> None:
     from dbvio_runtime.trajectory_io import write_kitti, write_tum
 
@@ -523,6 +547,7 @@ def _report(out: Path, plan: DemoPlan, results: dict, table: str, plots: dict[st
         "",
     ]
     lines += _static_report(results)
+    lines += _per_step_report(results)
     lines += _ood_report(results)
     w = results["world"]
     lines[3:3] = [f"World: `{w['name']}` (appearance {'default' if w['appearance'] == 'default' else 'wide'}, "
@@ -695,6 +720,8 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     static: dict[str, dict[str, Any]] = {m: {} for m in (*plan.methods, "imu_dead_reckoning_restarted")}
     plots: dict[str, list[str]] = {}
     unc_steps: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # held-out (err, var, status) of fp32
+    held_gt: dict[str, np.ndarray] = {}
+    held_est: dict[str, dict[str, np.ndarray]] = {}  # method -> sequence -> poses, for the per-step diagnostic
     for seq in test_seqs:
         T_gt = seq.T_world_cam
         ests: dict[str, np.ndarray] = {}
@@ -718,7 +745,9 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
         if "zero_motion" in plan.methods:  # what t_rel / ATE give an estimate that never moves (rooms bound both)
             ests["zero_motion"] = np.repeat(T_gt[:1], len(T_gt), axis=0)
         _write_trajectories(traj_dir / "ground_truth", seq.name, seq.times_s, T_gt)
+        held_gt[seq.name] = T_gt
         for method, T in ests.items():
+            held_est.setdefault(method, {})[seq.name] = T
             _write_trajectories(traj_dir / method, seq.name, seq.times_s, T)
             scores[method][seq.name] = evaluate_sequence(T_gt, T, plan.lengths_m)
             static[method][seq.name] = static_motion(seq.times_s, T, T_gt)
@@ -761,7 +790,8 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
                                "steps_per_stage": {s.name: s.epochs * (s.steps_per_epoch or 0) for s in cfg.stages},
                                "environment": _environment(), "preset": plan.preset,
                                "imu_units": {s.name: s.imu_errors for s in test_seqs},
-                               "static": _static_results(static), "world": world_info}
+                               "static": _static_results(static), "world": world_info,
+                               "per_step": _per_step_results(held_gt, held_est)}
     for m, per in scores.items():
         results[m] = method_entry(per)
     if ood is not None:

@@ -119,6 +119,15 @@ def test_quick_mav_demo_end_to_end(tmp_path):
     assert unit["model"].startswith("ADIS16448") and len(unit["vibration_hz"]) > 0
     report = (out / "report.md").read_text()
     assert "## Standing still" in report and "w/o DB is" not in report
+    # the per-step diagnostic: standing still at the start scores exactly the no-translation reference
+    ps = results["per_step"]
+    assert set(ps["methods"]) == set(results["plan"]["methods"])
+    still = ps["methods"]["zero_motion"]["translation"]
+    assert still["path_ratio"] == pytest.approx(0, abs=1e-9) and still["speed_correlation"] is None
+    assert still["median_error_m"] == pytest.approx(ps["reference"]["translation"]["median_error_m"])
+    assert ps["methods"]["zero_motion"]["rotation"]["median_deg"] == pytest.approx(
+        ps["reference"]["rotation"]["median_deg"], abs=1e-6)  # it never rotates either
+    assert "## Per step (held-out set)" in report
     seq = results["held_out_sequences"][0]
     assert (out / "plots" / f"{seq}_top_view.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

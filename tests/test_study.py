@@ -65,7 +65,6 @@ def test_study_json_schema_and_tables(study):
                                                                         axis1=1, axis2=2) - 1) / 2, -1, 1)))
                                 for T in gt.values()])
     assert rot["predict_no_rotation"]["median_deg"] == pytest.approx(np.median(steps_deg), abs=1e-6)
-    assert "## Rotation per step (seed 0)" in md and "predicting no rotation" in md
     # the translation diagnostic: step lengths of seed 0 against the true ones
     tr = doc["translation_per_step"]
     true_steps = np.concatenate([np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1) for T in gt.values()])
@@ -76,7 +75,8 @@ def test_study_json_schema_and_tables(study):
     assert full["speed_correlation"] == pytest.approx(np.corrcoef(est_steps, true_steps)[0, 1])
     errs_t = np.concatenate([relative_pose_error(T, est[n], delta=1).trans_errors_m for n, T in gt.items()])
     assert full["median_error_m"] == pytest.approx(np.median(errs_t))
-    assert "## Translation per step (seed 0)" in md and "predicting no translation" in md
+    assert "## Per step (seed 0)" in md and "predicting no rotation / no translation (reference)" in md
+    assert f"| {full['median_error_m']:.4f} | {full['path_ratio']:.3f} | {full['speed_correlation']:.3f} |" in md
 
 
 def test_rows_share_one_frontend_per_seed_and_keep_it_frozen(study):

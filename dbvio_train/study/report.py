@@ -111,81 +111,44 @@ def _seed0_trajectories(runner, key: str) -> dict[str, np.ndarray]:
         return {n: z[n] for n in z.files}
 
 
-def rotation_per_step(runner, rows: dict[str, dict], seed0: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
-    """Frame-to-frame rotation error (RPE, 1 frame, deg) of each row's seed-0 run, pooled over the
-    held-out sequences, beside what predicting no rotation at all scores (the ground truth's own
-    step rotation).  Why: r_rel integrates these errors over 100-800 m; a row whose median step
-    error is that of predicting no rotation has not learned the small rotations of straight driving,
-    whatever its r_rel.  ``seed0``: each row's seed-0 trajectories (:func:`_seed0_trajectories`)."""
-    from dbvio_train.eval.ate_rpe import error_statistics, relative_pose_error
+def _complete(gt: dict, seed0: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str, np.ndarray]]:
+    """The rows whose seed-0 run has every held-out sequence."""
+    return {k: est for k, est in seed0.items() if est and all(n in est for n in gt)}
+
+
+def rotation_per_step(runner, seed0: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
+    """Frame-to-frame rotation error of each row's seed-0 run, pooled over the held-out sequences,
+    beside predicting no rotation (:mod:`dbvio_train.eval.per_step`).  Why: r_rel integrates these
+    errors over 100-800 m; a row whose median step error is that of predicting no rotation has not
+    learned the small rotations of straight driving, whatever its r_rel.  ``seed0``: each row's
+    seed-0 trajectories (:func:`_seed0_trajectories`)."""
+    from dbvio_train.eval import per_step
 
     gt = runner.data.held_out_ground_truth()
-
-    def stats(errors: list[np.ndarray]) -> dict[str, float]:
-        st = error_statistics(np.concatenate(errors))
-        return {"median_deg": st.median, "rmse_deg": st.rmse, "steps": st.num}
-
-    no_rot = []
-    for T in gt.values():
-        T0 = T.copy()
-        T0[:, :3, :3] = np.eye(3)
-        no_rot.append(relative_pose_error(T, T0, delta=1).rot_errors_deg)
-    out: dict[str, Any] = {"predict_no_rotation": stats(no_rot), "rows": {}}
-    for key, est in seed0.items():
-        errs = [relative_pose_error(T, est[n], delta=1).rot_errors_deg for n, T in gt.items() if n in est]
-        if errs and len(errs) == len(gt):
-            out["rows"][key] = stats(errs)
-    return out
+    return {"predict_no_rotation": per_step.no_rotation_reference(gt),
+            "rows": {k: per_step.rotation_per_step(gt, est) for k, est in _complete(gt, seed0).items()}}
 
 
-def _step_lengths_m(T: np.ndarray) -> np.ndarray:
-    """``(N, 4, 4)`` poses -> ``(N-1,)`` length of each frame-to-frame relative translation (m)."""
-    rel = np.linalg.inv(T[:-1]) @ T[1:]
-    return np.linalg.norm(rel[:, :3, 3], axis=1)
-
-
-def translation_per_step(runner, rows: dict[str, dict], seed0: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
-    """Frame-to-frame translation of each row's seed-0 run, pooled over the held-out sequences: the RPE
-    (1 frame) translation error, the estimated path over the true one, and the correlation of the estimated
-    step lengths with the true ones, beside predicting no translation.  Why: a row that regresses to one
-    typical speed instead of measuring it (correlation near 0) can still score a moderate t_rel, most of
-    all in a room whose size bounds the error."""
-    from dbvio_train.eval.ate_rpe import relative_pose_error
+def translation_per_step(runner, seed0: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
+    """Frame-to-frame translation of each row's seed-0 run (error, estimated over true path, speed
+    correlation), beside predicting no translation.  Why: a row that regresses to a typical speed
+    instead of measuring it (correlation near 0) can still score a moderate t_rel, most of all in a
+    room whose size bounds the error."""
+    from dbvio_train.eval import per_step
 
     gt = runner.data.held_out_ground_truth()
-    true_steps = np.concatenate([_step_lengths_m(T) for T in gt.values()])
-    out: dict[str, Any] = {"predict_no_translation": {"median_error_m": float(np.median(true_steps)),
-                                                      "path_ratio": 0.0, "speed_correlation": None,
-                                                      "steps": int(true_steps.size)}, "rows": {}}
-    for key, est in seed0.items():
-        if not est or any(n not in est for n in gt):
-            continue
-        errs = np.concatenate([relative_pose_error(T, est[n], delta=1).trans_errors_m for n, T in gt.items()])
-        steps = np.concatenate([_step_lengths_m(est[n]) for n in gt])
-        corr = float(np.corrcoef(steps, true_steps)[0, 1]) if steps.std() > 0 else 0.0
-        out["rows"][key] = {"median_error_m": float(np.median(errs)),
-                            "path_ratio": float(steps.sum() / true_steps.sum()), "speed_correlation": corr,
-                            "steps": int(steps.size)}
-    return out
+    return {"predict_no_translation": per_step.no_translation_reference(gt),
+            "rows": {k: per_step.translation_per_step(gt, est) for k, est in _complete(gt, seed0).items()}}
 
 
-def translation_table(tr: dict[str, Any], rows: dict[str, dict]) -> str:
-    lines = ["| Method | key | median error (m) | path est / true | speed correlation |", "|---|---|---:|---:|---:|"]
-    ref = tr["predict_no_translation"]
-    lines.append(f"| predicting no translation (reference) | – | {ref['median_error_m']:.4f} | 0 | – |")
-    for k, v in tr["rows"].items():
-        lines.append(f"| {rows[k]['label']} | `{k}` | {v['median_error_m']:.4f} | {v['path_ratio']:.3f} | "
-                     f"{v['speed_correlation']:.3f} |")
-    return "\n".join(lines) + "\n"
+def per_step_markdown(doc: dict[str, Any]) -> str:
+    from dbvio_train.eval.per_step import per_step_table
 
-
-def rotation_table(rot: dict[str, Any], rows: dict[str, dict]) -> str:
-    lines = ["| Method | key | median (deg) | RMSE (deg) |", "|---|---|---:|---:|"]
-    ref = rot["predict_no_rotation"]
-    lines.append(f"| predicting no rotation (reference) | – | {ref['median_deg']:.4f} | {ref['rmse_deg']:.4f} |")
-    for k, v in rot["rows"].items():
-        lines.append(f"| {rows[k]['label']} | `{k}` | {v['median_deg']:.4f} | {v['rmse_deg']:.4f} |")
-    return "\n".join(lines) + "\n"
+    rot, tr = doc["rotation_per_step"], doc["translation_per_step"]
+    rows = {f"{doc['rows'][k]['label']} (`{k}`)": {"rotation": rot["rows"][k], "translation": tr["rows"][k]}
+            for k in rot["rows"] if k in tr["rows"]}
+    return per_step_table({"rotation": rot["predict_no_rotation"], "translation": tr["predict_no_translation"]},
+                          rows)
 
 
 def _plots(runner, rows: dict[str, dict], seed0: dict[str, dict[str, np.ndarray]]) -> list[str]:
@@ -248,8 +211,8 @@ def write_report(runner, chosen: list[Row], runs: dict[str, list[dict]], seeds: 
         "environment": environment(), "command": "dbvio-study " + " ".join(argv), "rows": rows,
     }
     seed0 = {k: _seed0_trajectories(runner, r.get("same_as") or k) for k, r in rows.items()}  # read once, for both
-    doc["rotation_per_step"] = rotation_per_step(runner, rows, seed0)
-    doc["translation_per_step"] = translation_per_step(runner, rows, seed0)
+    doc["rotation_per_step"] = rotation_per_step(runner, seed0)
+    doc["translation_per_step"] = translation_per_step(runner, seed0)
     doc["plots"] = _plots(runner, rows, seed0)
     write_json_atomic(runner.out / "study.json", doc)
     (runner.out / "study.md").write_text(markdown(doc, preset.paper_table))
@@ -285,16 +248,12 @@ def markdown(doc: dict[str, Any], paper_table: tuple[str, ...]) -> str:
         "",
         per_sequence_table(doc["rows"]),
     ]
-    if doc.get("rotation_per_step", {}).get("rows"):
-        lines += ["## Rotation per step (seed 0)", "",
-                  "Frame-to-frame rotation error (RPE over 1 frame) pooled over the held-out sequences, beside "
-                  "predicting no rotation (the ground truth's own step rotation): r_rel integrates these errors.", "",
-                  rotation_table(doc["rotation_per_step"], doc["rows"])]
-    if doc.get("translation_per_step", {}).get("rows"):
-        lines += ["## Translation per step (seed 0)", "",
-                  "Frame-to-frame translation pooled over the held-out sequences: the RPE (1 frame) error, the "
-                  "estimated path over the true path, and the correlation of the estimated step lengths with the "
-                  "true ones (near 0: the row outputs a typical speed instead of measuring it).", "",
-                  translation_table(doc["translation_per_step"], doc["rows"])]
+    if doc.get("rotation_per_step", {}).get("rows") and "translation_per_step" in doc:
+        lines += ["## Per step (seed 0)", "",
+                  "Frame-to-frame errors pooled over the held-out sequences (`dbvio_train.eval.per_step`): the "
+                  "RPE (1 frame) rotation and translation errors, the estimated over the true path, and the "
+                  "correlation of the estimated step lengths with the true ones (near 0: the row outputs a typical "
+                  "speed instead of measuring it), beside predicting no rotation / no translation. r_rel and t_rel "
+                  "integrate these errors.", "", per_step_markdown(doc)]
     lines += [f"![{Path(p).stem}]({p})" for p in doc.get("plots", [])]
     return "\n".join(lines) + "\n"
