@@ -50,6 +50,10 @@ def test_a_typical_speed_has_no_correlation_and_the_references_are_the_true_step
     typical[:, 2, 3] = np.arange(len(steps) + 1) * steps.mean()  # straight on at the mean speed
     tr = per_step.translation_per_step(gt, {"a": typical})
     assert tr["speed_correlation"] is None and tr["path_ratio"] == pytest.approx(1)
+    # never moving, to rounding (the runtime's identity steps composed): no correlation either, not noise's
+    parked = np.repeat(gt["a"][:1], len(gt["a"]), axis=0)
+    parked[:, :3, 3] += np.random.default_rng(0).normal(0, 1e-15, (len(parked), 3))
+    assert per_step.translation_per_step(gt, {"a": parked})["speed_correlation"] is None
     ref = per_step.no_translation_reference(gt)
     assert ref["median_error_m"] == pytest.approx(np.median(steps)) and ref["path_ratio"] == 0
     rel = np.linalg.inv(gt["a"][:-1]) @ gt["a"][1:]

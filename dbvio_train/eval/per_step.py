@@ -64,7 +64,8 @@ def translation_per_step(gt: Poses, est: Poses) -> dict[str, float | None]:
     errors = _pooled(gt, est, "trans_errors_m")
     true_steps = np.concatenate([step_lengths_m(T) for T in gt.values()])
     steps = np.concatenate([step_lengths_m(est[n]) for n in gt])
-    varies = all(x.std() > 1e-9 * max(abs(x.mean()), 1e-12) for x in (steps, true_steps))  # not constant to rounding
+    scale = max(float(true_steps.mean()), float(steps.mean()), 1e-12)  # a rounding-noise floor shared by both
+    varies = all(x.std() > 1e-9 * scale for x in (steps, true_steps))
     corr = float(np.corrcoef(steps, true_steps)[0, 1]) if varies else None
     return {"median_error_m": float(np.median(errors)), "path_ratio": float(steps.sum() / true_steps.sum()),
             "speed_correlation": corr, "steps": int(steps.size)}
