@@ -116,27 +116,25 @@ def _complete(gt: dict, seed0: dict[str, dict[str, np.ndarray]]) -> dict[str, di
     return {k: est for k, est in seed0.items() if est and all(n in est for n in gt)}
 
 
-def rotation_per_step(runner, seed0: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
+def rotation_per_step(gt: dict[str, np.ndarray], seed0: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
     """Frame-to-frame rotation error of each row's seed-0 run, pooled over the held-out sequences,
     beside predicting no rotation (:mod:`dbvio_train.eval.per_step`).  Why: r_rel integrates these
     errors over 100-800 m; a row whose median step error is that of predicting no rotation has not
-    learned the small rotations of straight driving, whatever its r_rel.  ``seed0``: each row's
-    seed-0 trajectories (:func:`_seed0_trajectories`)."""
+    learned the small rotations of straight driving, whatever its r_rel.  ``gt``: the held-out ground
+    truth; ``seed0``: each row's seed-0 trajectories (:func:`_seed0_trajectories`)."""
     from dbvio_train.eval import per_step
 
-    gt = runner.data.held_out_ground_truth()
     return {"predict_no_rotation": per_step.no_rotation_reference(gt),
             "rows": {k: per_step.rotation_per_step(gt, est) for k, est in _complete(gt, seed0).items()}}
 
 
-def translation_per_step(runner, seed0: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
+def translation_per_step(gt: dict[str, np.ndarray], seed0: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
     """Frame-to-frame translation of each row's seed-0 run (error, estimated over true path, speed
     correlation), beside predicting no translation.  Why: a row that regresses to a typical speed
     instead of measuring it (correlation near 0) can still score a moderate t_rel, most of all in a
     room whose size bounds the error."""
     from dbvio_train.eval import per_step
 
-    gt = runner.data.held_out_ground_truth()
     return {"predict_no_translation": per_step.no_translation_reference(gt),
             "rows": {k: per_step.translation_per_step(gt, est) for k, est in _complete(gt, seed0).items()}}
 
@@ -151,7 +149,8 @@ def per_step_markdown(doc: dict[str, Any]) -> str:
                           rows)
 
 
-def _plots(runner, rows: dict[str, dict], seed0: dict[str, dict[str, np.ndarray]]) -> list[str]:
+def _plots(runner, rows: dict[str, dict], gt: dict[str, np.ndarray],
+           seed0: dict[str, dict[str, np.ndarray]]) -> list[str]:
     """Bars of t_rel / r_rel with the seeds' spread, and top views of seed 0 on each held-out sequence."""
     import matplotlib
 
@@ -180,7 +179,7 @@ def _plots(runner, rows: dict[str, dict], seed0: dict[str, dict[str, np.ndarray]
         plt.close(fig)
         files.append(p)
     own = {k: t for k, t in seed0.items() if not rows[k].get("same_as")}  # a row that is another's runs: drawn once
-    for name, T_gt in runner.data.held_out_ground_truth().items():
+    for name, T_gt in gt.items():
         est = {k: t[name] for k, t in own.items() if name in t}
         if est:
             files.append(plot_trajectories_top_view(out / f"{name}_top_view.png", T_gt, est,
@@ -202,18 +201,19 @@ def write_report(runner, chosen: list[Row], runs: dict[str, list[dict]], seeds: 
     """Write ``study.json``, ``study.md`` and the plots; returns the json content."""
     rows = {r.key: row_entry(r, runs[r.key]) for r in chosen if r.key in runs}
     preset = runner.preset
+    gt = runner.data.held_out_ground_truth()  # read once, as each row's seed-0 run, for the diagnostics and plots
     doc: dict[str, Any] = {
         "preset": preset.name, "commit": runner.commit, "seeds": seeds, "budget": runner.budget.to_dict(),
-        "held_out_sequences": list(runner.data.held_out_ground_truth()),
+        "held_out_sequences": list(gt),
         "lengths_m": list(runner.data.plan.lengths_m), "config": preset.config_name,
         "stages": {"frontend": _stage_dict(runner.stage1), "row": _stage_dict(runner.row_stage)},
         "wall_s_this_invocation": wall_s, "data_build_s": runner.data.build_s,
         "environment": environment(), "command": "dbvio-study " + " ".join(argv), "rows": rows,
     }
-    seed0 = {k: _seed0_trajectories(runner, r.get("same_as") or k) for k, r in rows.items()}  # read once, for both
-    doc["rotation_per_step"] = rotation_per_step(runner, seed0)
-    doc["translation_per_step"] = translation_per_step(runner, seed0)
-    doc["plots"] = _plots(runner, rows, seed0)
+    seed0 = {k: _seed0_trajectories(runner, r.get("same_as") or k) for k, r in rows.items()}
+    doc["rotation_per_step"] = rotation_per_step(gt, seed0)
+    doc["translation_per_step"] = translation_per_step(gt, seed0)
+    doc["plots"] = _plots(runner, rows, gt, seed0)
     write_json_atomic(runner.out / "study.json", doc)
     (runner.out / "study.md").write_text(markdown(doc, preset.paper_table))
     return doc
