@@ -556,9 +556,12 @@ def _report(out: Path, plan: DemoPlan, results: dict, table: str, plots: dict[st
                     f"`{w['dataset_digest'][:16]}`.", ""]
     budget = results.get("training_budget")
     if budget:
+        refits = "".join(f" Before stage `{r['stage']}` ({r['elapsed_s']:.0f} s spent, {r['left_s']:.0f} s left, "
+                         f"the finished stages ran at {r['speed']:.2f}x their probe's time) the stages left got "
+                         f"{r['step_scale']:.2f} of their configured steps." for r in budget.get("refits", []))
         lines[-1:-1] = [f"Training budget: {budget['budget_s']:.0f} s; the configured steps were predicted at "
-                        f"{budget['predicted_s']:.0f} s on this machine, so every stage ran "
-                        f"{budget['step_scale']:.2f} of its steps ({results['steps_per_stage']})."]
+                        f"{budget['predicted_s']:.0f} s on this machine, so every stage was planned at "
+                        f"{budget['step_scale']:.2f} of its steps.{refits} Steps run: {results['steps_per_stage']}."]
     unc = results.get("uncertainty")
     if unc:
         cal = unc["calibration"] or {}
@@ -678,17 +681,20 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     # 2. training (staged)
     t = time.perf_counter()
     cfg = load_config(REPO_CONFIGS / plan.config)
-    budget = None
+    budget = guard = None
     if plan.budget_s is not None:
-        from dbvio_train.train.budget import fit_to_budget
+        from dbvio_train.train.budget import BudgetGuard, fit_to_budget
 
         left_s = plan.budget_s - (time.perf_counter() - t0) - plan.reserve_s
+        configured = cfg
         cfg, budget = fit_to_budget(cfg, train_seqs, left_s)
+        guard = BudgetGuard(configured, budget, started=t)  # re-fits the later stages to the time left
         timings["train_probe"] = time.perf_counter() - t
         if progress:
             print(f"training budget {left_s:.0f} s: predicted {budget.predicted_s:.0f} s for the configured steps, "
                   f"step scale {budget.step_scale:.2f}")
-    result = train(cfg, out / "train", train_sequences=train_seqs, progress=progress)
+    result = train(cfg, out / "train", train_sequences=train_seqs, progress=progress, before_stage=guard)
+    cfg = result.config  # the steps the stages ran
     model = result.model.eval()
     timings["train"] = time.perf_counter() - t
 
@@ -786,7 +792,7 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     results: dict[str, Any] = {"plan": asdict(plan), "commit": commit, "timings_s": timings,
                                "depth_source": depth_source,
                                "held_out_sequences": [s.name for s in test_seqs],
-                               "training_budget": budget.to_dict() if budget else None,
+                               "training_budget": {**budget.to_dict(), "refits": guard.to_dict()} if budget else None,
                                "steps_per_stage": {s.name: s.epochs * (s.steps_per_epoch or 0) for s in cfg.stages},
                                "environment": _environment(), "preset": plan.preset,
                                "imu_units": {s.name: s.imu_errors for s in test_seqs},

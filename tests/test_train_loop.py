@@ -247,6 +247,66 @@ def test_fit_to_budget_probes_each_stage_and_shortens_only_when_needed(cfg, sequ
     assert short.stages[0].steps_per_epoch < 40
 
 
+def test_budget_guard_refits_the_stages_left_to_the_time_left():
+    """At a stage boundary the stages left get the time that is left, at the probe's rates times how much
+    slower (or faster) the finished stages ran than their probe; from the configured steps, never above."""
+    from dbvio_train.train.budget import MIN_STEPS_PER_EPOCH, BudgetGuard, BudgetPlan, scale_stages
+
+    configured = TrainConfig.from_dict(tiny_raw(stages=[
+        {"name": "frontend", "decoder": "single", "epochs": 4, "steps_per_epoch": 200, "lr_schedule": [[0, 1e-3]]},
+        {"name": "dual_age", "decoder": "dual", "freeze_frontend": True, "epochs": 2, "steps_per_epoch": 100,
+         "lr_schedule": [[0, 1e-3]]}]))
+    plan = BudgetPlan(budget_s=250.0, seconds_per_step={"frontend": 0.5, "dual_age": 0.1},
+                      planned_steps={"frontend": 800, "dual_age": 200}, predicted_s=420.0, step_scale=0.5)
+    planned = scale_stages(configured, 0.5)  # 4 x 100 and 2 x 50 steps: 200 + 10 s predicted
+    now = [0.0]
+    guard = BudgetGuard(configured, plan, started=0.0, clock=lambda: now[0])
+
+    now[0] = 150.0  # the first stage ran faster than its probe (0.75x): the second gets all its steps back
+    fast = guard(1, planned)
+    assert [s.steps_per_epoch for s in fast.stages] == [100, 100]
+    assert fast.stages[0] == planned.stages[0] and fast.stages[1] == configured.stages[1]
+    now[0] = 240.0  # 1.2x slower: 200 steps would take 24 s, 10 s are left
+    slow = guard(1, planned)
+    assert slow.stages[1].steps_per_epoch == round(100 * 10.0 / 24.0)
+    assert [(s.epochs, s.lr_schedule) for s in slow.stages] == [(s.epochs, s.lr_schedule) for s in configured.stages]
+    now[0] = 300.0  # over budget already: the fewest steps an epoch may have
+    late = guard(1, planned)
+    assert late.stages[1].steps_per_epoch == MIN_STEPS_PER_EPOCH
+    refits = guard.to_dict()
+    assert [r["step_scale"] for r in refits] == pytest.approx([1.0, 10.0 / 24.0, 0.0])
+    assert [r["speed"] for r in refits] == pytest.approx([0.75, 1.2, 1.5])
+    assert refits[1] == {"stage": "dual_age", "elapsed_s": 240.0, "left_s": 10.0, "speed": pytest.approx(1.2),
+                         "predicted_s": pytest.approx(24.0), "step_scale": pytest.approx(10.0 / 24.0)}
+
+
+def test_before_stage_changes_the_later_stages_steps_and_nothing_else(cfg, sequences, tmp_path):
+    import dataclasses
+
+    from dbvio_train.errors import ConfigError
+
+    calls = []
+
+    def longer(index, c):
+        calls.append((index, c))
+        return dataclasses.replace(c, stages=c.stages[:index] + (dataclasses.replace(c.stages[index], steps_per_epoch=2),))
+
+    res = train(cfg, tmp_path / "a", sequences, progress=False, before_stage=longer)
+    assert [i for i, _ in calls] == [1] and calls[0][1] == cfg  # once, before the second stage
+    assert [r["stage"] for r in res.history] == ["frontend"] * 2 + ["dual_age"] * 4
+    assert res.config.stages[1].steps_per_epoch == 2 and res.config.stages[0] == cfg.stages[0]
+    assert TrainConfig.from_dict(load_checkpoint_dict(res.checkpoint_path)["train_config"]) == res.config
+
+    def other_lr(index, c):
+        return dataclasses.replace(c, stages=c.stages[:index] + (dataclasses.replace(c.stages[index], alpha=1.0),))
+
+    with pytest.raises(ConfigError, match="more than steps_per_epoch of stage 'dual_age'"):
+        train(cfg, tmp_path / "b", sequences, progress=False, before_stage=other_lr)
+    with pytest.raises(ConfigError, match="outside the stages"):
+        train(cfg, tmp_path / "c", sequences, progress=False,
+              before_stage=lambda i, c: dataclasses.replace(c, grad_clip_norm=1.0))
+
+
 @pytest.mark.slow
 def test_age_init_from_raw_starts_the_stage_at_the_raw_encoder_once_and_resumes_exactly(sequences, tmp_path):
     """``age_init = "from_raw"``: at its start the AGE stage copies the trained raw inertial encoder into the

@@ -7,12 +7,19 @@ few probe steps and, if the planned steps would not fit, scales every stage's
 ``steps_per_epoch`` by one factor -- epochs and the LR milestones (in epochs) stay, so the
 schedule keeps its shape, only each epoch is shorter.  The factor and the measurements are
 recorded with the results: fewer steps on a slower machine is a stated trade, not a hidden one.
+
+A few probe steps cannot see how fast a shared machine will be ten minutes later: on one 2-core
+VM the same stage ran 18-41 % slower than its probe, and as often faster.  So :class:`BudgetGuard`
+re-fits at every stage boundary: the stages not yet run get the time that is left, at the probe's
+rates corrected by how fast the finished stages actually ran (never more than their configured steps).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import tempfile
+import time
+from collections.abc import Callable
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,14 +60,15 @@ def step_scale(seconds_per_step: dict[str, float], steps: dict[str, int], budget
     return 1.0 if predicted <= budget_s else budget_s / predicted
 
 
-def scale_stages(cfg: TrainConfig, scale: float) -> TrainConfig:
-    """``cfg`` with every stage's ``steps_per_epoch`` times ``scale`` (at least MIN_STEPS_PER_EPOCH)."""
+def scale_stages(cfg: TrainConfig, scale: float, first: int = 0) -> TrainConfig:
+    """``cfg`` with the ``steps_per_epoch`` of every stage from index ``first`` on times ``scale``
+    (at least MIN_STEPS_PER_EPOCH, at most the configured); the stages before ``first`` as they are."""
     if not 0 < scale <= 1:
         raise ValueError(f"scale must lie in (0, 1], got {scale}")
     if scale == 1:
         return cfg
-    stages = []
-    for s in cfg.stages:
+    stages = list(cfg.stages[:first])
+    for s in cfg.stages[first:]:
         planned_steps(s)
         steps = max(MIN_STEPS_PER_EPOCH, int(round(s.steps_per_epoch * scale)))
         stages.append(dataclasses.replace(s, steps_per_epoch=min(steps, s.steps_per_epoch)))
@@ -96,3 +104,52 @@ def fit_to_budget(cfg: TrainConfig, train_sequences: Sequence, budget_s: float,
     plan = BudgetPlan(budget_s=float(budget_s), seconds_per_step=sps, planned_steps=steps,
                       predicted_s=float(sum(sps[k] * steps[k] for k in steps)), step_scale=float(scale))
     return scale_stages(cfg, scale), plan
+
+
+@dataclass(frozen=True)
+class StageRefit:
+    """One re-fit at a stage boundary: what had been spent, what was left, what was decided."""
+
+    stage: str
+    elapsed_s: float
+    left_s: float
+    speed: float  # measured time of the finished stages / their probe prediction
+    predicted_s: float  # the stages left at their configured steps, at the corrected rates
+    step_scale: float  # on the configured steps of the stages left
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+class BudgetGuard:
+    """``train(..., before_stage=guard)``: keeps a staged run inside ``plan.budget_s`` whatever the
+    machine does after the probe.
+
+    ``configured``: the config as written (before :func:`fit_to_budget` shortened it); the stages
+    left are re-scaled from it, so a fast first stage gives the later ones their steps back.
+    ``started``: the clock reading at which the budget's time began (before the probe ran).
+    """
+
+    def __init__(self, configured: TrainConfig, plan: BudgetPlan, started: float,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
+        self.configured, self.plan, self.started, self.clock = configured, plan, float(started), clock
+        self.refits: list[StageRefit] = []
+
+    def __call__(self, index: int, cfg: TrainConfig) -> TrainConfig:
+        """The config for stages ``index`` on (called before each stage after the first one run)."""
+        sps, now = self.plan.seconds_per_step, self.clock()
+        elapsed, left = now - self.started, self.plan.budget_s - (now - self.started)
+        done = sum(sps[s.name] * planned_steps(s) for s in cfg.stages[:index])
+        # the probe's prediction for the steps that did run, against the wall time they (and the probe) took
+        speed = elapsed / done if done > 0 else 1.0
+        rest = self.configured.stages[index:]
+        predicted = speed * sum(sps[s.name] * planned_steps(s) for s in rest)
+        scale = 1.0 if predicted <= left else max(left, 0.0) / predicted
+        out = dataclasses.replace(cfg, stages=tuple(cfg.stages[:index]) + tuple(rest))
+        out = scale_stages(out, max(scale, 1e-9), first=index)
+        self.refits.append(StageRefit(stage=cfg.stages[index].name, elapsed_s=float(elapsed), left_s=float(left),
+                                      speed=float(speed), predicted_s=float(predicted), step_scale=float(scale)))
+        return out
+
+    def to_dict(self) -> list[dict[str, Any]]:
+        return [r.to_dict() for r in self.refits]

@@ -22,7 +22,8 @@ precision, the metrics log and validation have modules of their own.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence as TypingSequence
 
@@ -74,6 +75,8 @@ class TrainResult:
     model: nn.Module | None = None
     finished: bool = True  # False when stopped early by ``stop_after_steps``
     timing: dict[str, float] = field(default_factory=dict)
+    #: the config the stages ran (``before_stage`` may have changed the later stages' steps)
+    config: TrainConfig | None = None
 
 
 def train(
@@ -84,6 +87,7 @@ def train(
     resume: bool | str | Path = False,
     stop_after_steps: int | None = None,
     val_sequences: TypingSequence | None = None,
+    before_stage: Callable[[int, TrainConfig], TrainConfig] | None = None,
 ) -> TrainResult:
     """Train ``train_cfg``'s stages; checkpoints and ``metrics.csv`` go to ``out_dir``.
 
@@ -93,6 +97,10 @@ def train(
     ``resume``: True = ``out_dir/checkpoints/last.pt``, or a checkpoint path.
     ``stop_after_steps``: stop (with a checkpoint) once the global step count reaches it --
     an interruption on purpose, used by tests and by time-sliced jobs.
+    ``before_stage(index, cfg)``: called (on rank 0; the others take its answer) before each stage that
+    starts after another ran in this call (not before the first one, nor on resume); it may return ``cfg`` with other ``steps_per_epoch`` for
+    stages ``index`` on and nothing else (:class:`~dbvio_train.train.budget.BudgetGuard` does).
+    Checkpoints then record that config: resume with it.
     Under ``torchrun`` each rank calls this; rank 0 writes files.
     """
     from dbvio_train.model import DBVIO
@@ -145,7 +153,7 @@ def train(
             checkpoints=CheckpointPolicy(ckpt_dir, train_cfg.checkpoint_every_steps, stop_after_steps),
             validator=validator, progress=progress,
         )
-        results = _run_stages(run, position, step, meta, ckpt)
+        results, run = _run_stages(run, position, step, meta, ckpt, before_stage)
         finished = not (results and results[-1].stopped)
         if finished and ctx.is_main:
             run.checkpoints.keep(FINAL_CHECKPOINT)
@@ -154,19 +162,27 @@ def train(
         run.log.close()
         model.eval().cpu()
         path = ckpt_dir / (FINAL_CHECKPOINT if finished else LAST_CHECKPOINT)
-        return TrainResult(path, list(run.log.rows), model, finished, _total_timing(results))
+        return TrainResult(path, list(run.log.rows), model, finished, _total_timing(results), run.cfg)
     finally:
         ddp_mod.shutdown(ctx)
 
 
 def _run_stages(run: TrainingRun, position: Position, step: int, meta: dict[str, Any],
-                ckpt: dict[str, Any] | None) -> list[StageResult]:
+                ckpt: dict[str, Any] | None,
+                before_stage: Callable[[int, TrainConfig], TrainConfig] | None = None,
+                ) -> tuple[list[StageResult], TrainingRun]:
     """Run the stages from ``position`` on, in order, until one stops early; each starts from the
-    ``meta`` assembled from the results before it.  ``ckpt``: the resumed checkpoint (its stage's state)."""
+    ``meta`` assembled from the results before it.  ``ckpt``: the resumed checkpoint (its stage's state).
+    Returns the results and the run (its config as ``before_stage`` left it)."""
     results: list[StageResult] = []
     for index in range(position.stage, len(run.cfg.stages)):
-        stage = run.cfg.stages[index]
         here = index == position.stage
+        if before_stage is not None and not here:
+            # rank 0 decides (its clock), every rank runs the same steps
+            new = ddp_mod.all_gather_objects(run.ctx, before_stage(index, run.cfg) if run.ctx.is_main else None)[0]
+            check_steps_only_change(run.cfg, new, index)
+            run = replace(run, cfg=new)
+        stage = run.cfg.stages[index]
         precision = resolve_precision(stage.amp_mode(run.cfg.amp), run.device.type)
         sr = prepare_stage(run, position if here else Position(index, 0, 0), step,
                            assemble_meta(meta, results, run.validator), precision, ckpt if here else None)
@@ -177,7 +193,23 @@ def _run_stages(run: TrainingRun, position: Position, step: int, meta: dict[str,
             break
         if run.ctx.is_main:
             run.checkpoints.keep(f"stage_{stage.name}.pt")
-    return results
+    return results, run
+
+
+def check_steps_only_change(old: TrainConfig, new: TrainConfig, index: int) -> None:
+    """``new`` may differ from ``old`` only in the ``steps_per_epoch`` of stages ``index`` on: anything
+    else would change what the stages already run (or the data, model, seed) under the run's feet."""
+    if len(new.stages) != len(old.stages):
+        raise ConfigError(f"before_stage changed the number of stages ({len(old.stages)} -> {len(new.stages)})")
+    for i, (a, b) in enumerate(zip(old.stages, new.stages)):
+        same = a == b if i < index else replace(b, steps_per_epoch=a.steps_per_epoch) == a
+        if not same:
+            what = "a stage that already ran" if i < index else "more than steps_per_epoch of"
+            raise ConfigError(f"before_stage changed {what} stage {a.name!r}")
+        if i >= index and (b.steps_per_epoch is None or b.steps_per_epoch < 1):
+            raise ConfigError(f"before_stage gave stage {a.name!r} steps_per_epoch={b.steps_per_epoch}")
+    if replace(new, stages=old.stages) != old:
+        raise ConfigError("before_stage changed the run's config outside the stages' steps_per_epoch")
 
 
 def _total_timing(results: TypingSequence[StageResult]) -> dict[str, float]:
