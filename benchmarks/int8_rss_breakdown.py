@@ -16,10 +16,11 @@ free heap is trimmed (what of the steady figure is freed-but-kept heap), and RSS
 
 Modes:
 
-* ``default``: the runtime as it is (OpenVINO reads the ONNX file, see
-  :mod:`dbvio_runtime.openvino_backend`); ``memory-first``: ``backend="onnxruntime",
-  int8_conv="qlinearconv"`` (no OpenVINO);
-* ``ov-ir``, ``ov-ir-release``, ``ov-ir-cache-release`` (**probes, not in the runtime**): the
+* ``default``: the runtime as it is (since the IR cache landed, OpenVINO compiles from a cached IR
+  and drops its mapped weight pages: :mod:`dbvio_runtime.openvino_backend`); ``memory-first``:
+  ``backend="onnxruntime", int8_conv="qlinearconv"`` (no OpenVINO); ``ov-onnx``: the graphs the
+  choice cache puts on OpenVINO compiled from their ONNX files (the default before the IR cache);
+* ``ov-ir``, ``ov-ir-release``, ``ov-ir-cache-release`` (the probes that led to the IR cache): the
   graphs the choice cache puts on OpenVINO are compiled from a batch-fixed OpenVINO IR
   (``.xml``/``.bin``, written once by the warm-up run), which OpenVINO memory-maps instead of
   holding the ONNX-converted constants in the heap; ``-release`` then drops the mapped weight
@@ -30,7 +31,7 @@ Modes:
 * ``+arena2`` after any mode: ``MALLOC_ARENA_MAX=2`` in the child's environment.
 
 ``--compare``: one more process steps the default odometer and one whose OpenVINO graphs are
-``ov-ir-cache-release`` sessions on the same frames in alternating blocks (step-time ratio, largest
+compiled from their ONNX files (``ov-onnx``) on the same frames in alternating blocks (step-time ratio, largest
 pose difference, each swapped graph's largest output difference).  The step medians of the memory
 runs are one process each, not a comparison.
 """
@@ -52,7 +53,7 @@ from typing import Any
 
 import numpy as np
 
-MODES = ("default", "memory-first", "ov-ir", "ov-ir-release", "ov-ir-cache-release")
+MODES = ("default", "memory-first", "ov-onnx", "ov-ir", "ov-ir-release", "ov-ir-cache-release")
 DEFAULT_RUNS = ("default", "default+arena2", "memory-first", "ov-ir", "ov-ir-release", "ov-ir-cache-release",
                 "ov-ir-cache-release+arena2")
 MADV_DONTNEED = 4
@@ -199,11 +200,17 @@ def child(model_dir: Path, mode: str, steps: int, threads: int, work: Path) -> d
     released = 0.0
     for g in m.graphs:
         hit = None
-        if mode.startswith("ov-ir") and cache_dir is not None:
+        if mode.startswith(("ov-ir", "ov-onnx")) and cache_dir is not None:
             cands = candidates(g, opts.backend, opts.int8_conv, has_dynamic_int8(m, g))
             if len(cands) > 1:
                 hit = ChoiceCache(cache_dir / "choices").lookup(g, choice_key(g, cands, plan[g.name]), cands)
-        if hit is not None and hit.backend == "openvino":
+        if hit is not None and hit.backend == "openvino" and mode == "ov-onnx":
+            from dbvio_runtime.openvino_backend import OpenVinoSession
+
+            spec = g.variant(hit.variant)
+            sessions[g.name], chosen[g.name] = OpenVinoSession(spec, m.verified_path(spec), plan[g.name]), \
+                f"openvino-onnx/{hit.variant}"
+        elif hit is not None and hit.backend == "openvino":
             spec = g.variant(hit.variant)
             s = IrEncoderSession(spec, m.verified_path(spec), plan[g.name], work, "cache" in mode, "release" in mode)
             released += s.released_mb
@@ -241,13 +248,14 @@ def child(model_dir: Path, mode: str, steps: int, threads: int, work: Path) -> d
 
 
 def child_compare(model_dir: Path, steps: int, threads: int | None, work: Path, blocks: int = 16) -> dict[str, Any]:
-    """One process: the default odometer (A) and one whose OpenVINO graphs are ``ov-ir-cache-release``
-    sessions (B; the onnxruntime sessions are A's), stepped on the same frames in alternating blocks.
+    """One process: the default odometer (A) and one whose OpenVINO graphs are compiled from their ONNX
+    files (B, ``ov-onnx``; the onnxruntime sessions are A's), stepped on the same frames in alternating blocks.
 
     Returns the step medians and their ratio, the largest pose difference over the run, and each
     swapped graph's largest output difference on random inputs."""
     from benchmarks.soak import RealisticStream
     from dbvio_runtime.odometer import Odometer, OdometerOptions
+    from dbvio_runtime.openvino_backend import OpenVinoSession
     from dbvio_runtime.selection import trial_inputs
 
     opts = OdometerOptions(threads=threads, keep_trajectory=False)
@@ -259,7 +267,7 @@ def child_compare(model_dir: Path, steps: int, threads: int | None, work: Path, 
         if c["backend"] != "openvino":
             continue
         spec = m.graph(g).variant(c["variant"])
-        s = IrEncoderSession(spec, m.verified_path(spec), a._sessions[g].threads, work, cache=True, release=True)
+        s = OpenVinoSession(spec, m.verified_path(spec), a._sessions[g].threads)
         feeds = trial_inputs(spec)
         ref, got = a._sessions[g].run(feeds), s.run(feeds)
         out_diff[g] = float(max(np.abs(ref[n] - got[n]).max() for n in ref))
@@ -280,7 +288,8 @@ def child_compare(model_dir: Path, steps: int, threads: int | None, work: Path, 
                     times[name].append(time.perf_counter() - t)
         pose_diff = max(pose_diff, float(np.abs(a.state().pose - b.state().pose).max()))
     ma, mb = float(np.median(times["A"])), float(np.median(times["B"]))
-    return {"threads": threads, "default_ms": round(ma * 1e3, 2), "ov_ir_cache_release_ms": round(mb * 1e3, 2),
+    return {"threads": threads, "default_ms": round(ma * 1e3, 2), "ov_onnx_ms": round(mb * 1e3, 2),
+            "default_sources": {g: getattr(a._sessions[g], "source", "onnxruntime") for g in a.graph_choices},
             "ratio": round(mb / ma, 3), "steps_each": len(times["A"]), "max_pose_diff": pose_diff,
             "max_output_diff": out_diff, "load_avg": [round(x, 2) for x in os.getloadavg()]}
 
@@ -316,6 +325,33 @@ def render(results: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def pin_choices(model_dir: Path, threads: int, pins: list[str]) -> dict[str, str]:
+    """Write ``GRAPH=BACKEND[:VARIANT]`` into the runtime's choice cache (as the default options key
+    it at ``threads``): a loaded machine's first-load trial is noisy, and a memory figure is only
+    comparable with the same choices.  Returns what was pinned."""
+    from dbvio_runtime.manifest import Manifest
+    from dbvio_runtime.odometer import OdometerOptions
+    from dbvio_runtime.schedule import graph_levels, thread_plan
+    from dbvio_runtime.selection import Candidate, ChoiceCache, candidates, choice_key, has_dynamic_int8
+
+    opts = OdometerOptions(threads=threads, keep_trajectory=False)
+    m = Manifest.load(model_dir)
+    plan = thread_plan(graph_levels(m), opts.threads, opts.small_graph_threads, opts.parallel)
+    cache = ChoiceCache(opts.resolved_graph_cache() / "choices")
+    out = {}
+    for pin in pins:
+        name, _, label = pin.partition("=")
+        backend, _, variant = label.partition(":")
+        g = m.graph(name)
+        cands = candidates(g, opts.backend, opts.int8_conv, has_dynamic_int8(m, g))
+        chosen = Candidate(backend, variant or "default")
+        if chosen not in cands:
+            raise SystemExit(f"--pin {pin}: not a candidate of {name} ({[c.label for c in cands]})")
+        cache.store(g, choice_key(g, cands, plan[name]), chosen, {"pinned_by": "benchmarks/int8_rss_breakdown.py"})
+        out[name] = chosen.label
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", type=Path, required=True, help="the int8 model folder")
@@ -323,9 +359,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="OdometerOptions.threads (1: benchmarks/run.py's soaks)")
     ap.add_argument("--runs", nargs="*", default=list(DEFAULT_RUNS), help=f"modes, each optionally +arena2 ({MODES})")
     ap.add_argument("--compare", action="store_true",
-                    help="also time the default against ov-ir-cache-release side by side and compare their outputs")
+                    help="also time the default against ov-onnx side by side and compare their outputs")
     ap.add_argument("--compare-threads", type=int, default=2, help="OdometerOptions.threads of --compare")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--pin", nargs="*", default=[], metavar="GRAPH=BACKEND[:VARIANT]",
+                    help="after the warm-up, set these graphs' cached choices (e.g. rgb_encoder=openvino:qlinearconv)")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--work", type=Path, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -340,12 +378,13 @@ def main(argv: list[str] | None = None) -> int:
         work = Path(tmp)
         # warm-up: the choice cache (first load trials), the IR files and OpenVINO's model cache
         run_mode(args.model, "default", 2, args.threads, work)
+        pinned = pin_choices(args.model, args.threads, args.pin) if args.pin else {}
         if any(r.startswith("ov-ir") for r in args.runs):
             run_mode(args.model, "ov-ir-cache-release", 2, args.threads, work)
         results = [run_mode(args.model, r, args.steps, args.threads, work) for r in args.runs]
         compare = run_mode(args.model, "compare", 5, args.compare_threads, work) if args.compare else None
-    doc = {"model": str(args.model), "load_avg": [round(x, 2) for x in os.getloadavg()], "results": results,
-           "compare": compare}
+    doc = {"model": str(args.model), "load_avg": [round(x, 2) for x in os.getloadavg()], "pinned": pinned,
+           "results": results, "compare": compare}
     if args.json:
         args.json.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
     print(render(results))

@@ -25,6 +25,20 @@ once), checks the inputs and outputs against the manifest and compiles the graph
   ran on the same core, each getting half of it (unpinned, each had a core of its own;
   OpenVINO restores the thread's affinity when the call returns).
 
+With a graph cache (``OdometerOptions.graph_cache``, the folder onnxruntime's optimised graphs
+use) the session compiles from an OpenVINO IR instead of the ONNX file: the batch-fixed model is
+saved once as ``.xml`` + ``.bin`` (:class:`IrCache`, keyed by the source's sha256, the OpenVINO
+version and the batch; a sidecar holds both files' sha256, an entry that no longer matches is
+rebuilt, never loaded).  Compiling from the IR maps the ``.bin`` instead of holding the ONNX
+frontend's converted constants in the heap, and once the CPU plugin has repacked the weights into
+its own buffers the session drops the mapped ``.bin`` pages (``madvise(MADV_DONTNEED)`` on this
+process's read-only mappings of that file, Linux): on the paper int8 model, 31 MB less peak RSS
+for the two encoders at the same outputs and step time (``benchmarks/int8_rss_breakdown.py``).
+A page read later comes back from the file (OpenVINO reads some constants, e.g. small MatMul
+weights, from the mapping at run time); entries are replaced by rename, never rewritten in place,
+so a mapped file never changes under a session -- edit a cached ``.bin`` in place and a running
+session computes with the edit.
+
 openvino is an optional extra (``pip install dbvio-runtime[openvino]``) and is imported only
 when a session is built.  Errors are the runtime's own: :class:`OpenVinoNotInstalledError`
 (no openvino), :class:`OpenVinoUnsupportedGraphError` (OpenVINO cannot read or compile a graph
@@ -36,7 +50,12 @@ disagrees with the manifest).
 
 from __future__ import annotations
 
+import json
+import os
+import sys
+import tempfile
 import threading
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -45,7 +64,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .errors import ManifestError, ModelIntegrityError
-from .manifest import BATCH_DIM, GraphSpec, Manifest
+from .manifest import BATCH_DIM, GraphSpec, Manifest, sha256_file
 
 #: the runtime runs every graph at batch 1
 RUNTIME_BATCH = 1
@@ -207,46 +226,41 @@ class OpenVinoSession:
     """One ONNX graph on OpenVINO's CPU plugin: ``run(env) -> {output name: float32 array}``.
 
     Built from ``path`` (a file the caller verified, e.g. ``Manifest.verified_path``);
-    ``threads`` caps the graph's threads (None: OpenVINO's default).  Safe to call from several
-    threads: each concurrent call gets its own infer request (one is kept per concurrent
-    caller, normally one); outputs are fresh arrays, never views of OpenVINO's buffers.
+    ``threads`` caps the graph's threads (None: OpenVINO's default).  ``ir_cache``: a folder
+    for the graph's OpenVINO IR (see the module docstring; None: compile from the ONNX file).
+    Safe to call from several threads: each concurrent call gets its own infer request (one is
+    kept per concurrent caller, normally one); outputs are fresh arrays, never views of
+    OpenVINO's buffers.
     """
 
     def __init__(self, spec: GraphSpec, path: str | Path, threads: int | None = None,
-                 batch: int = RUNTIME_BATCH):
-        ov = _ov()
-        core = _get_core()
+                 batch: int = RUNTIME_BATCH, ir_cache: str | Path | None = None):
         self.spec = spec
         self.threads = threads
         path = Path(path)
         if not path.is_file():
             raise ModelIntegrityError(f"graph {spec.name!r}: {str(path)!r} is missing or not a regular file")
         properties = compile_properties(threads)
-        from openvino.frontend import OpConversionFailure
-
-        try:
-            model = read_onnx(path)
-        except OpConversionFailure as e:
-            ops = _unsupported_ops(str(e))
-            raise OpenVinoUnsupportedGraphError(
-                f"graph {spec.name!r}: OpenVINO {ov.__version__} cannot convert {spec.file!r}"
-                + (f" (operators: {', '.join(ops)})" if ops else "") + f": {_short(e)}", ops) from e
-        except Exception as e:  # GeneralFailure: not ONNX, truncated, unreadable
-            raise ModelIntegrityError(f"graph {spec.name!r}: {spec.file!r} is not a loadable ONNX graph "
-                                      f"(OpenVINO): {_short(e)}") from e
-        in_ports, _ = _check_io(spec, model, batch)
-        try:
-            model.reshape({in_ports[s.name]: ov.PartialShape(_concrete(s.shape, batch)) for s in spec.inputs})
-        except Exception as e:
-            raise ManifestError(f"graph {spec.name!r}: OpenVINO cannot fix the batch axis to {batch}: {e}") from e
-        _, out_ports = _check_io_static(spec, model, batch)
-        try:
-            self.compiled = core.compile_model(model, "CPU", properties)
-        except Exception as e:  # the CPU plugin lacks a kernel for an operator that did convert
-            raise OpenVinoUnsupportedGraphError(
-                f"graph {spec.name!r}: OpenVINO {ov.__version__} cannot compile {spec.file!r} for CPU: {_short(e)}",
-                _unsupported_ops(str(e))) from e
-        del model  # the compiled model holds its own (repacked) weights
+        ir = None
+        if ir_cache is not None:
+            cache = IrCache(ir_cache)
+            ir = cache.lookup(spec, batch)
+            if ir is None:
+                try:
+                    ir = cache.build(spec, batch, lambda: _batch_fixed_model(spec, path, batch))
+                except OSError as e:
+                    warnings.warn(f"dbvio_runtime: OpenVINO IR cache {str(ir_cache)!r} unusable ({e}); "
+                                  f"compiling {spec.name!r} from its ONNX file", RuntimeWarning, stacklevel=2)
+        self.source = "ir" if ir is not None else "onnx"
+        self.released_bytes = 0
+        if ir is None:
+            model = _batch_fixed_model(spec, path, batch)
+            self.compiled = _compile(spec, model, properties)
+            del model  # the compiled model holds its own (repacked) weights
+        else:
+            self.compiled = _compile(spec, str(ir), properties)
+            _check_compiled(spec, self.compiled, batch)
+            self.released_bytes = drop_mapped_pages(ir.with_suffix(".bin"))
         self.input_names = [t.name for t in spec.inputs]
         self.output_names = [t.name for t in spec.outputs]
         by_name = {}
@@ -271,6 +285,149 @@ class OpenVinoSession:
                 self._free.append(req)
 
 
+def _batch_fixed_model(spec: GraphSpec, path: Path, batch: int) -> Any:
+    """The ONNX graph read by OpenVINO, its I/O checked against ``spec``, the batch axis fixed to ``batch``."""
+    ov = _ov()
+    from openvino.frontend import OpConversionFailure
+
+    try:
+        model = read_onnx(path)
+    except OpConversionFailure as e:
+        ops = _unsupported_ops(str(e))
+        raise OpenVinoUnsupportedGraphError(
+            f"graph {spec.name!r}: OpenVINO {ov.__version__} cannot convert {spec.file!r}"
+            + (f" (operators: {', '.join(ops)})" if ops else "") + f": {_short(e)}", ops) from e
+    except Exception as e:  # GeneralFailure: not ONNX, truncated, unreadable
+        raise ModelIntegrityError(f"graph {spec.name!r}: {spec.file!r} is not a loadable ONNX graph "
+                                  f"(OpenVINO): {_short(e)}") from e
+    in_ports, _ = _check_io(spec, model, batch)
+    try:
+        model.reshape({in_ports[s.name]: ov.PartialShape(_concrete(s.shape, batch)) for s in spec.inputs})
+    except Exception as e:
+        raise ManifestError(f"graph {spec.name!r}: OpenVINO cannot fix the batch axis to {batch}: {e}") from e
+    _check_io_static(spec, model, batch)
+    return model
+
+
+def _compile(spec: GraphSpec, model: Any, properties: dict[str, Any]) -> Any:
+    """``model`` (an ``openvino.Model`` or an IR path) compiled for the CPU plugin."""
+    ov = _ov()
+    try:
+        return _get_core().compile_model(model, "CPU", properties)
+    except Exception as e:  # the CPU plugin lacks a kernel for an operator that did convert
+        raise OpenVinoUnsupportedGraphError(
+            f"graph {spec.name!r}: OpenVINO {ov.__version__} cannot compile {spec.file!r} for CPU: {_short(e)}",
+            _unsupported_ops(str(e))) from e
+
+
+def _check_compiled(spec: GraphSpec, compiled: Any, batch: int) -> None:
+    """A model compiled from a cached IR: the manifest's names, dtypes and batch-``batch`` shapes.
+
+    Reading every port's element type here, in the loading thread, also matters: a probe that
+    skipped it hung in pyopenvino (a static initialiser) when two encoders made their first
+    calls from two threads."""
+    for kind, specs, actual in (("input", spec.inputs, compiled.inputs), ("output", spec.outputs, compiled.outputs)):
+        by_name = {n: p for p in actual for n in _names(p)}
+        want = [s.name for s in specs]
+        if len(actual) != len(specs) or any(n not in by_name for n in want):
+            raise ManifestError(f"graph {spec.name!r}: cached IR {kind} names {sorted(by_name)} disagree with the "
+                                f"manifest {want}")
+    _check_io_static(spec, compiled, batch)
+    for kind, specs, actual in (("input", spec.inputs, compiled.inputs), ("output", spec.outputs, compiled.outputs)):
+        by_name = {n: p for p in actual for n in _names(p)}
+        for s in specs:
+            dtype = str(np.dtype(by_name[s.name].get_element_type().to_dtype()))
+            if dtype != s.dtype:
+                raise ManifestError(f"graph {spec.name!r}: cached IR {kind} {s.name!r} dtype is {dtype}, "
+                                    f"manifest says {s.dtype}")
+
+
+#: ``madvise`` advice that drops a range's pages (a private file mapping reads them again from the file)
+_MADV_DONTNEED = 4
+
+
+def drop_mapped_pages(path: str | Path) -> int:
+    """``madvise(MADV_DONTNEED)`` over this process's read-only mappings of ``path``; bytes advised.
+
+    Why: OpenVINO maps an IR's ``.bin`` and reads the weights from it while compiling; once the
+    CPU plugin has repacked them the mapping's pages are only resident memory.  Dropping them is
+    safe whatever OpenVINO does later: a read-only private mapping of an unchanged file reads
+    the same bytes back on the next access.  Linux only (0 elsewhere, nothing done)."""
+    if not sys.platform.startswith("linux"):
+        return 0
+    import ctypes
+
+    target = os.path.realpath(path)
+    try:
+        maps = Path("/proc/self/maps").read_text().splitlines()
+        madvise = ctypes.CDLL(None, use_errno=True).madvise
+    except (OSError, AttributeError):
+        return 0
+    madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+    done = 0
+    for line in maps:
+        parts = line.split(maxsplit=5)
+        if len(parts) < 6 or parts[5] != target or "w" in parts[1]:
+            continue
+        lo, hi = (int(x, 16) for x in parts[0].split("-"))
+        if madvise(lo, hi - lo, _MADV_DONTNEED) == 0:
+            done += hi - lo
+    return done
+
+
+class IrCache:
+    """Batch-fixed OpenVINO IRs of verified ONNX graphs under ``root``: :meth:`lookup` finds an intact
+    entry (else None), :meth:`build` saves one.  Each entry is ``<graph>-<key>.xml`` + ``.bin``
+    and a ``.json`` sidecar with both files' sha256; a mismatch (truncated, edited) is a miss."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+
+    def _entry(self, spec: GraphSpec, batch: int) -> Path:
+        import hashlib
+
+        # the manifest's I/O is in the key: a spec that changed is a miss, so the ONNX checks run again
+        io = [[t.name, list(t.shape), t.dtype] for t in (*spec.inputs, *spec.outputs)]
+        doc = {"source_sha256": spec.sha256, "openvino": _ov().__version__, "batch": int(batch), "format": "ir",
+               "io": io}
+        key = hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+        return self.root / f"{spec.name}-{key[:24]}.xml"
+
+    def lookup(self, spec: GraphSpec, batch: int) -> Path | None:
+        xml = self._entry(spec, batch)
+        try:
+            doc = json.loads(xml.with_suffix(".json").read_text(encoding="utf-8"))
+            ok = (doc.get("source_sha256") == spec.sha256 and doc.get("xml_sha256") == sha256_file(xml)
+                  and doc.get("bin_sha256") == sha256_file(xml.with_suffix(".bin")))
+        except (OSError, ValueError):
+            return None
+        return xml if ok else None
+
+    def build(self, spec: GraphSpec, batch: int, model: Any) -> Path:
+        """Save ``model()`` (the batch-fixed ``openvino.Model``) as the entry; returns its ``.xml``."""
+        from .ort_cache import write_json_atomic
+
+        ov = _ov()
+        xml = self._entry(spec, batch)
+        self.root.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{spec.name}-", dir=self.root))
+        try:
+            m = model()
+            ov.save_model(m, str(tmp / "g.xml"), compress_to_fp16=False)
+            del m
+            doc = {"graph": spec.name, "source_sha256": spec.sha256, "openvino": ov.__version__, "batch": int(batch),
+                   "xml_sha256": sha256_file(tmp / "g.xml"), "bin_sha256": sha256_file(tmp / "g.bin")}
+            os.replace(tmp / "g.bin", xml.with_suffix(".bin"))  # the .bin first: the .xml names a complete pair
+            os.replace(tmp / "g.xml", xml)
+        finally:
+            for f in tmp.iterdir() if tmp.exists() else ():
+                f.unlink()
+            if tmp.exists():
+                tmp.rmdir()
+        write_json_atomic(xml.with_suffix(".json"), doc)
+        return xml
+
+
 def _check_io_static(spec: GraphSpec, model: Any, batch: int) -> tuple[dict[str, Any], dict[str, Any]]:
     """After the reshape: every input and output has exactly the manifest's shape at ``batch``."""
     ports = {}
@@ -290,9 +447,11 @@ def _check_io_static(spec: GraphSpec, model: Any, batch: int) -> tuple[dict[str,
     return ports["input"], ports["output"]
 
 
-def open_openvino_graph(manifest: Manifest, spec: GraphSpec, threads: int | None = None) -> OpenVinoSession:
-    """A checked OpenVINO session for ``spec``, built from the sha256-verified file."""
-    return OpenVinoSession(spec, manifest.verified_path(spec), threads)
+def open_openvino_graph(manifest: Manifest, spec: GraphSpec, threads: int | None = None,
+                        ir_cache: str | Path | None = None) -> OpenVinoSession:
+    """A checked OpenVINO session for ``spec``, built from the sha256-verified file (``ir_cache``:
+    the folder of its IR, see :class:`IrCache`)."""
+    return OpenVinoSession(spec, manifest.verified_path(spec), threads, ir_cache=ir_cache)
 
 
 def load_openvino_sessions(manifest: Manifest, opts: Any,
@@ -310,8 +469,15 @@ def load_openvino_sessions(manifest: Manifest, opts: Any,
     if unknown:
         raise ManifestError(f"manifest has no graphs {unknown} (has {names})")
     plan = thread_plan(graph_levels(manifest), opts.threads, opts.small_graph_threads, opts.parallel)
-    return {g.name: open_openvino_graph(manifest, g, threads=plan[g.name]) for g in manifest.graphs
-            if graphs is None or g.name in graphs}
+    return {g.name: open_openvino_graph(manifest, g, threads=plan[g.name], ir_cache=ir_cache_dir(opts))
+            for g in manifest.graphs if graphs is None or g.name in graphs}
+
+
+def ir_cache_dir(opts: Any) -> Path | None:
+    """Where ``opts`` (an :class:`~dbvio_runtime.odometer.OdometerOptions`) keeps OpenVINO IRs: the
+    ``openvino`` folder of its graph cache; None without a graph cache (compile from ONNX)."""
+    root = opts.resolved_graph_cache() if opts is not None else None
+    return None if root is None else Path(root) / "openvino"
 
 
 def available() -> bool:

@@ -67,10 +67,10 @@ class DepthNormalisation:
 
 
 def _resize(img: NDArray, height: int, width: int) -> NDArray:
+    if img.shape[0] == height and img.shape[1] == width:
+        return img  # a camera at the model's size never loads OpenCV for this (~15 MB of libraries)
     import cv2  # lazy: keeps `import dbvio_runtime` fast
 
-    if img.shape[0] == height and img.shape[1] == width:
-        return img
     return cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
 
 

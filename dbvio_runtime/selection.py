@@ -103,9 +103,9 @@ def open_candidate(manifest: Manifest, spec: GraphSpec, cand: Candidate, threads
     """A checked session of ``spec`` as ``cand`` (sha256 verified first, as every session)."""
     target = spec.variant(cand.variant)
     if cand.backend == "openvino":
-        from .openvino_backend import open_openvino_graph
+        from .openvino_backend import open_openvino_graph, ir_cache_dir
 
-        return open_openvino_graph(manifest, target, threads=threads)
+        return open_openvino_graph(manifest, target, threads=threads, ir_cache=ir_cache_dir(opts))
     from .sessions import open_graph
 
     return open_graph(manifest, target, opts, threads)

@@ -238,6 +238,63 @@ def test_wrong_io_raises(fp32, change):
         OpenVinoSession(bad, fp32.graph_path(g), threads=1)
 
 
+def test_ir_cache_builds_once_matches_the_onnx_session_and_drops_the_weight_pages(int8_qdq, tmp_path):
+    """With a graph cache the session compiles from a batch-fixed IR saved once (a second session reads it
+    back, untouched), gives the ONNX-compiled session's outputs, and drops the mapped .bin pages after compiling."""
+    from dbvio_runtime.openvino_backend import IrCache
+
+    g = int8_qdq.graph("rgb_encoder")
+    feeds = {t.name: np.random.default_rng(1).standard_normal([1 if d == "batch" else d for d in t.shape])
+             .astype(np.float32) for t in g.inputs}
+    ref = open_openvino_graph(int8_qdq, g, threads=1).run(feeds)
+    first = open_openvino_graph(int8_qdq, g, threads=1, ir_cache=tmp_path / "ir")
+    entry = IrCache(tmp_path / "ir").lookup(g, 1)
+    assert first.source == "ir" and entry is not None and entry.with_suffix(".bin").stat().st_size > 0
+    stamp = {f.name: f.stat().st_mtime_ns for f in (tmp_path / "ir").iterdir()}
+    assert sorted(stamp) == sorted(entry.with_suffix(x).name for x in (".bin", ".json", ".xml"))  # no temp left
+    second = open_openvino_graph(int8_qdq, g, threads=1, ir_cache=tmp_path / "ir")
+    assert {f.name: f.stat().st_mtime_ns for f in (tmp_path / "ir").iterdir()} == stamp  # read back, not rebuilt
+    if sys.platform.startswith("linux"):
+        assert second.released_bytes >= entry.with_suffix(".bin").stat().st_size // 2
+    for s in (first, second):  # after the pages were dropped the weights still read right
+        for k, v in s.run(feeds).items():
+            np.testing.assert_allclose(v, ref[k], rtol=0, atol=_bound(ref[k], FP32_RTOL, FP32_ATOL))
+
+
+def test_ir_cache_rebuilds_a_damaged_entry_and_falls_back_when_unwritable(fp32, tmp_path):
+    from dbvio_runtime.openvino_backend import IrCache
+
+    g = fp32.graph("inertial_raw")
+    s = open_openvino_graph(fp32, g, threads=1, ir_cache=tmp_path / "ir")
+    entry = IrCache(tmp_path / "ir").lookup(g, 1)
+    # a flipped weight byte, in a new file: ``s`` maps the old one, and OpenVINO reads some constants
+    # (this graph's MatMul weights) from the mapping at run time, so an in-place edit would change ``s`` too
+    damaged = bytearray(entry.with_suffix(".bin").read_bytes())
+    damaged[0] ^= 0xFF
+    (tmp_path / "damaged.bin").write_bytes(bytes(damaged))
+    os.replace(tmp_path / "damaged.bin", entry.with_suffix(".bin"))
+    assert IrCache(tmp_path / "ir").lookup(g, 1) is None
+    again = open_openvino_graph(fp32, g, threads=1, ir_cache=tmp_path / "ir")
+    assert again.source == "ir" and IrCache(tmp_path / "ir").lookup(g, 1) == entry
+    feeds = {t.name: np.ones([1 if d == "batch" else d for d in t.shape], np.float32) for t in g.inputs}
+    for k, v in again.run(feeds).items():
+        np.testing.assert_array_equal(v, s.run(feeds)[k])
+    blocked = tmp_path / "file"
+    blocked.write_text("not a folder")
+    with pytest.warns(RuntimeWarning, match="IR cache"):
+        fallback = open_openvino_graph(fp32, g, threads=1, ir_cache=blocked / "ir")
+    assert fallback.source == "onnx"
+
+
+def test_ir_cache_does_not_hide_a_manifest_that_disagrees_with_the_graph(fp32, tmp_path):
+    g = fp32.graph("branch_rot")
+    open_openvino_graph(fp32, g, threads=1, ir_cache=tmp_path / "ir")
+    for bad in (dataclasses.replace(g, inputs=(dataclasses.replace(g.inputs[0], name="nope"), *g.inputs[1:])),
+                dataclasses.replace(g, inputs=tuple(dataclasses.replace(t, shape=(1, *t.shape[1:])) for t in g.inputs))):
+        with pytest.raises(ManifestError, match="branch_rot"):
+            OpenVinoSession(bad, fp32.graph_path(g), threads=1, ir_cache=tmp_path / "ir")
+
+
 def test_fixed_batch_in_the_manifest_where_the_graph_has_a_symbolic_one_raises(fp32):
     g = fp32.graph("visual_fusion")
     bad = dataclasses.replace(g, inputs=tuple(dataclasses.replace(t, shape=(1, *t.shape[1:])) for t in g.inputs))
