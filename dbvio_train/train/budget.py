@@ -113,7 +113,7 @@ class StageRefit:
     stage: str
     elapsed_s: float
     left_s: float
-    speed: float  # measured time of the finished stages / their probe prediction
+    speed: float  # time since the budget began (the probe's own included) / the probe's prediction of the stages run
     predicted_s: float  # the stages left at their configured steps, at the corrected rates
     step_scale: float  # on the configured steps of the stages left
 
