@@ -557,7 +557,7 @@ def _report(out: Path, plan: DemoPlan, results: dict, table: str, plots: dict[st
     budget = results.get("training_budget")
     if budget:
         refits = "".join(f" Before stage `{r['stage']}` ({r['elapsed_s']:.0f} s spent, {r['left_s']:.0f} s left, "
-                         f"the finished stages ran at {r['speed']:.2f}x their probe's time) the stages left got "
+                         f"stage 1 ran at {r['speed']:.2f}x its probe's time) the stages left got "
                          f"{r['step_scale']:.2f} of their configured steps." for r in budget.get("refits", []))
         lines[-1:-1] = [f"Training budget: {budget['budget_s']:.0f} s; the configured steps were predicted at "
                         f"{budget['predicted_s']:.0f} s on this machine, so every stage was planned at "
@@ -688,7 +688,7 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
         left_s = plan.budget_s - (time.perf_counter() - t0) - plan.reserve_s
         configured = cfg
         cfg, budget = fit_to_budget(cfg, train_seqs, left_s)
-        guard = BudgetGuard(configured, budget, started=t)  # re-fits the later stages to the time left
+        guard = BudgetGuard(configured, budget, started=t)  # re-fits the later stages to the time left, once
         timings["train_probe"] = time.perf_counter() - t
         if progress:
             print(f"training budget {left_s:.0f} s: predicted {budget.predicted_s:.0f} s for the configured steps, "

@@ -247,37 +247,47 @@ def test_fit_to_budget_probes_each_stage_and_shortens_only_when_needed(cfg, sequ
     assert short.stages[0].steps_per_epoch < 40
 
 
-def test_budget_guard_refits_the_stages_left_to_the_time_left():
-    """At a stage boundary the stages left get the time that is left, at the probe's rates times how much
-    slower (or faster) the finished stages ran than their probe; from the configured steps, never above."""
+def test_budget_guard_refits_the_stages_left_once_to_the_time_left():
+    """When the first stage has run, the stages left get the time that is left, by one factor on their configured
+    steps, at the probe's rates (times the first stage's slowdown against its probe, never a speed-up); later
+    boundaries keep that, so alternative later stages keep equal steps."""
     from dbvio_train.train.budget import MIN_STEPS_PER_EPOCH, BudgetGuard, BudgetPlan, scale_stages
 
     configured = TrainConfig.from_dict(tiny_raw(stages=[
         {"name": "frontend", "decoder": "single", "epochs": 4, "steps_per_epoch": 200, "lr_schedule": [[0, 1e-3]]},
         {"name": "dual_age", "decoder": "dual", "freeze_frontend": True, "epochs": 2, "steps_per_epoch": 100,
+         "lr_schedule": [[0, 1e-3]]},
+        {"name": "no_db", "decoder": "single", "freeze_frontend": True, "epochs": 2, "steps_per_epoch": 100,
          "lr_schedule": [[0, 1e-3]]}]))
-    plan = BudgetPlan(budget_s=250.0, seconds_per_step={"frontend": 0.5, "dual_age": 0.1},
-                      planned_steps={"frontend": 800, "dual_age": 200}, predicted_s=420.0, step_scale=0.5)
-    planned = scale_stages(configured, 0.5)  # 4 x 100 and 2 x 50 steps: 200 + 10 s predicted
+    plan = BudgetPlan(budget_s=250.0, seconds_per_step={"frontend": 0.5, "dual_age": 0.1, "no_db": 0.1},
+                      planned_steps={"frontend": 800, "dual_age": 200, "no_db": 200}, predicted_s=440.0,
+                      step_scale=0.5)
+    planned = scale_stages(configured, 0.5)  # 4 x 100, 2 x 50, 2 x 50 steps: 200 + 10 + 10 s predicted
     now = [0.0]
-    guard = BudgetGuard(configured, plan, started=0.0, clock=lambda: now[0])
 
-    now[0] = 150.0  # the first stage ran faster than its probe (0.75x): the second gets all its steps back
-    fast = guard(1, planned)
-    assert [s.steps_per_epoch for s in fast.stages] == [100, 100]
-    assert fast.stages[0] == planned.stages[0] and fast.stages[1] == configured.stages[1]
-    now[0] = 240.0  # 1.2x slower: 200 steps would take 24 s, 10 s are left
-    slow = guard(1, planned)
-    assert slow.stages[1].steps_per_epoch == round(100 * 10.0 / 24.0)
+    def guard_at(t):
+        now[0] = t
+        g = BudgetGuard(configured, plan, started=0.0, clock=lambda: now[0])
+        return g, g(1, planned)
+
+    # the first stage ran faster than its probe (0.75x): the later ones get all their steps back (40 s at the
+    # probe's rates, 100 s left), not a speed-up on top
+    g, fast = guard_at(150.0)
+    assert [s.steps_per_epoch for s in fast.stages] == [100, 100, 100]
+    assert fast.stages[0] == planned.stages[0] and fast.stages[1:] == configured.stages[1:]
+    assert g.to_dict()[0] == {"stage": "dual_age", "elapsed_s": 150.0, "left_s": 100.0, "speed": pytest.approx(0.75),
+                              "predicted_s": pytest.approx(40.0), "step_scale": 1.0}
+    now[0] = 249.0  # a later boundary keeps the re-fit: both decoders run the same steps
+    assert g(2, fast) is fast and len(g.to_dict()) == 1
+    # 1.2x slower: 40 s would take 48 s, 10 s are left -> one factor for both later stages
+    g, slow = guard_at(240.0)
+    assert slow.stages[1].steps_per_epoch == slow.stages[2].steps_per_epoch == round(100 * 10.0 / 48.0)
     assert [(s.epochs, s.lr_schedule) for s in slow.stages] == [(s.epochs, s.lr_schedule) for s in configured.stages]
-    now[0] = 300.0  # over budget already: the fewest steps an epoch may have
-    late = guard(1, planned)
-    assert late.stages[1].steps_per_epoch == MIN_STEPS_PER_EPOCH
-    refits = guard.to_dict()
-    assert [r["step_scale"] for r in refits] == pytest.approx([1.0, 10.0 / 24.0, 0.0])
-    assert [r["speed"] for r in refits] == pytest.approx([0.75, 1.2, 1.5])
-    assert refits[1] == {"stage": "dual_age", "elapsed_s": 240.0, "left_s": 10.0, "speed": pytest.approx(1.2),
-                         "predicted_s": pytest.approx(24.0), "step_scale": pytest.approx(10.0 / 24.0)}
+    assert g.to_dict()[0]["step_scale"] == pytest.approx(10.0 / 48.0)
+    # over budget already: the fewest steps an epoch may have
+    g, late = guard_at(300.0)
+    assert late.stages[1].steps_per_epoch == late.stages[2].steps_per_epoch == MIN_STEPS_PER_EPOCH
+    assert g.to_dict()[0]["step_scale"] == 0.0
 
 
 def test_before_stage_changes_the_later_stages_steps_and_nothing_else(cfg, sequences, tmp_path):

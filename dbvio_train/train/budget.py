@@ -10,8 +10,13 @@ recorded with the results: fewer steps on a slower machine is a stated trade, no
 
 A few probe steps cannot see how fast a shared machine will be ten minutes later: on one 2-core
 VM the same stage ran 18-41 % slower than its probe, and as often faster.  So :class:`BudgetGuard`
-re-fits at every stage boundary: the stages not yet run get the time that is left, at the probe's
-rates corrected by how fast the finished stages actually ran (never more than their configured steps).
+re-fits once, when the first stage (the long one) has run: the stages not yet run get the time that
+is left, by one factor on their configured steps, at the probe's rates -- times how much slower the
+first stage ran than its probe, never faster (the probe errors of the stages measured here were not
+one machine-wide factor: the first stage's probe ran 20-30 % slow while the later stages' ran 9-15 %
+fast).  Once, and one factor, because later stages are often alternatives to each other (the car
+demo's DB and w/o-DB decoders): re-fitting each boundary gave them unequal steps, which biases the
+ablation.  What the later stages' own probe error costs is left to the reserve after training.
 """
 
 from __future__ import annotations
@@ -114,7 +119,7 @@ class StageRefit:
     elapsed_s: float
     left_s: float
     speed: float  # time since the budget began (the probe's own included) / the probe's prediction of the stages run
-    predicted_s: float  # the stages left at their configured steps, at the corrected rates
+    predicted_s: float  # the stages left at their configured steps, at the probe's rates x max(speed, 1)
     step_scale: float  # on the configured steps of the stages left
 
     def to_dict(self) -> dict[str, Any]:
@@ -128,6 +133,7 @@ class BudgetGuard:
     ``configured``: the config as written (before :func:`fit_to_budget` shortened it); the stages
     left are re-scaled from it, so a fast first stage gives the later ones their steps back.
     ``started``: the clock reading at which the budget's time began (before the probe ran).
+    Re-fits at its first call only (see the module docstring); later calls keep the config.
     """
 
     def __init__(self, configured: TrainConfig, plan: BudgetPlan, started: float,
@@ -137,13 +143,15 @@ class BudgetGuard:
 
     def __call__(self, index: int, cfg: TrainConfig) -> TrainConfig:
         """The config for stages ``index`` on (called before each stage after the first one run)."""
+        if self.refits:
+            return cfg
         sps, now = self.plan.seconds_per_step, self.clock()
         elapsed, left = now - self.started, self.plan.budget_s - (now - self.started)
         done = sum(sps[s.name] * planned_steps(s) for s in cfg.stages[:index])
         # the probe's prediction for the steps that did run, against the wall time they (and the probe) took
         speed = elapsed / done if done > 0 else 1.0
         rest = self.configured.stages[index:]
-        predicted = speed * sum(sps[s.name] * planned_steps(s) for s in rest)
+        predicted = max(speed, 1.0) * sum(sps[s.name] * planned_steps(s) for s in rest)
         scale = 1.0 if predicted <= left else max(left, 0.0) / predicted
         out = dataclasses.replace(cfg, stages=tuple(cfg.stages[:index]) + tuple(rest))
         out = scale_stages(out, max(scale, 1e-9), first=index)
