@@ -185,3 +185,17 @@ def test_the_mav_preset_is_the_demos_mav_plan():
     s1, s2 = mav.stages(BUDGETS["study"])
     # the MAV config's no-AGE / AGE stages become one decoder stage with the AGE input on
     assert s2.freeze_frontend and s2.use_age and s2.decoder == "dual"
+
+
+def test_a_budget_the_data_cannot_hold_is_said_where_it_happens():
+    """An epoch is at most one pass over the training windows, so a budget above that runs fewer steps:
+    the row records what ran, and the runner warns (a car study asked for 1 800 decoder steps and ran 777)."""
+    import warnings
+
+    from dbvio_train.study.runner import check_steps
+
+    with pytest.warns(RuntimeWarning, match="ran 777 of the budget's 1800 steps"):
+        check_steps("row full seed 0", 777, 1800)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_steps("row full seed 0", 600, 600)

@@ -108,6 +108,17 @@ def _train(cfg, out: Path, train_seqs: list, progress: bool):
     return train(cfg, out, train_sequences=train_seqs, progress=progress, resume=last.is_file())
 
 
+def check_steps(what: str, done: int, wanted: int) -> None:
+    """Warn when a training ran fewer steps than the budget asked: an epoch holds at most one pass over the
+    training windows, so a budget above ``epochs x batches per pass`` is silently capped (the table's
+    ``steps`` column has the real count; this says so where it happens)."""
+    if done < wanted:
+        import warnings
+
+        warnings.warn(f"{what}: ran {done} of the budget's {wanted} steps (each epoch is capped at one pass over "
+                      "the training windows); the row records the steps it ran", RuntimeWarning, stacklevel=2)
+
+
 def steps_done(result) -> int:
     """Optimiser steps a finished training ran: its checkpoint's count (the metrics log keeps only
     every ``log_every_steps``-th step)."""
@@ -193,6 +204,7 @@ class StudyRunner:
         self._log(f"front-end {fe} seed {seed}: {self.budget.frontend_steps} steps")
         t = time.perf_counter()
         res = _train(cfg, out, train_seqs, self.progress)
+        check_steps(f"front-end {fe} seed {seed}", steps_done(res), self.stage1.epochs * self.stage1.steps_per_epoch)
         info = {"frontend": fe, "seed": seed, "steps": steps_done(res),
                 "wall_s": time.perf_counter() - t, "commit": self.commit}
         _write_json(info_path, info)
@@ -215,9 +227,10 @@ class StudyRunner:
         t = time.perf_counter()
         res = _train(cfg, self.out / "rows" / row.key / f"seed{seed}", train_seqs, self.progress)
         train_s = time.perf_counter() - t
+        done = steps_done(res)
+        check_steps(f"row {row.key} seed {seed}", done, stage.epochs * stage.steps_per_epoch)
         return self._finish(row, seed, res.model.eval(), test_seqs, train_s,
-                            {"frontend": fe_info["steps"], "row": steps_done(res)},
-                            fe_info["wall_s"])
+                            {"frontend": fe_info["steps"], "row": done}, fe_info["wall_s"])
 
     def _vsvio_run(self, row: Row, seed: int) -> dict:
         from dbvio_train.model import ModelConfig
@@ -233,6 +246,7 @@ class StudyRunner:
         t = time.perf_counter()
         res = _train(cfg, self.out / "rows" / row.key / f"seed{seed}", train_seqs, self.progress)
         train_s = time.perf_counter() - t
+        check_steps(f"row vsvio seed {seed}", steps_done(res), stage.epochs * stage.steps_per_epoch)
         return self._finish(row, seed, res.model.eval(), test_seqs, train_s,
                             {"frontend": 0, "row": steps_done(res)}, 0.0)
 
