@@ -560,7 +560,8 @@ def _report(out: Path, plan: DemoPlan, results: dict, table: str, plots: dict[st
                          f"stage 1 ran at {r['speed']:.2f}x its probe's time) the stages left got "
                          f"{r['step_scale']:.2f} of their configured steps." for r in budget.get("refits", []))
         lines[-1:-1] = [f"Training budget: {budget['budget_s']:.0f} s; the configured steps were predicted at "
-                        f"{budget['predicted_s']:.0f} s on this machine, so every stage was planned at "
+                        f"{budget['predicted_s']:.0f} s on this machine; with stage 1 planned at "
+                        f"{budget.get('first_stage_margin', 1.0):.2f}x its probe's time, every stage was planned at "
                         f"{budget['step_scale']:.2f} of its steps.{refits} Steps run: {results['steps_per_stage']}."]
     unc = results.get("uncertainty")
     if unc:

@@ -232,7 +232,7 @@ def test_budget_scales_every_stage_to_fit_and_keeps_the_schedule_shape(cfg):
     assert scale_stages(big, 1.0) is big
 
 
-def test_fit_to_budget_probes_each_stage_and_shortens_only_when_needed(cfg, sequences):
+def test_fit_to_budget_probes_each_stage_and_shortens_only_when_needed(cfg, sequences, monkeypatch):
     from dbvio_train.train.budget import fit_to_budget
 
     same, plan = fit_to_budget(cfg, sequences, budget_s=1e6, probe_steps=2)
@@ -245,6 +245,15 @@ def test_fit_to_budget_probes_each_stage_and_shortens_only_when_needed(cfg, sequ
     short, plan = fit_to_budget(big, sequences, budget_s=probe.predicted_s / 4, probe_steps=2)
     assert plan.step_scale < 1.0
     assert short.stages[0].steps_per_epoch < 40
+    # stage 1 is planned with a margin: a budget of exactly the probe's prediction still shortens it,
+    # to 1 / margin of its steps when it is the only stage
+    fixed = {"frontend": 0.5}
+    monkeypatch.setattr("dbvio_train.train.budget.probe_seconds_per_step", lambda *a, **k: fixed)
+    _, plan = fit_to_budget(big, sequences, budget_s=0.5 * 40, probe_steps=2, first_stage_margin=1.25)
+    assert plan.first_stage_margin == 1.25 and plan.step_scale == pytest.approx(0.8)
+    assert plan.predicted_s == pytest.approx(20.0)  # the prediction stays the probe's own
+    with pytest.raises(ValueError, match="first_stage_margin"):
+        fit_to_budget(big, sequences, budget_s=20.0, first_stage_margin=0.9)
 
 
 def test_budget_guard_refits_the_stages_left_once_to_the_time_left():

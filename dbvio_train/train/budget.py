@@ -10,8 +10,8 @@ recorded with the results: fewer steps on a slower machine is a stated trade, no
 
 A few probe steps cannot see how fast a shared machine will be ten minutes later: on one 2-core
 VM the same stage ran 18-41 % slower than its probe, and as often faster.  So :class:`BudgetGuard`
-re-fits once, when the first stage (the long one) has run: the stages not yet run get the time that
-is left, by one factor on their configured steps, at the probe's rates -- times how much slower the
+plans the first stage (the long one) with a margin (``FIRST_STAGE_MARGIN``) and re-fits once, when
+it has run: the stages not yet run get the time that is left, by one factor on their configured steps, at the probe's rates -- times how much slower the
 first stage ran than its probe, never faster (the probe errors of the stages measured here were not
 one machine-wide factor: the first stage's probe ran 20-30 % slow while the later stages' ran 9-15 %
 fast).  Once, and one factor, because later stages are often alternatives to each other (the car
@@ -34,6 +34,9 @@ from .config import StageConfig, TrainConfig
 
 #: the fewest steps an epoch is scaled down to (below that a stage barely moves)
 MIN_STEPS_PER_EPOCH = 10
+#: the first stage is planned as if it ran this much slower than its probe: on this project's 2-core VM
+#: stage 1 has run 0.80-1.31x its probe's time; the guard gives what it does not use to the later stages
+FIRST_STAGE_MARGIN = 1.3
 
 
 @dataclass(frozen=True)
@@ -43,8 +46,10 @@ class BudgetPlan:
     budget_s: float
     seconds_per_step: dict[str, float]
     planned_steps: dict[str, int]
-    predicted_s: float
+    predicted_s: float  # the configured steps at the probe's rates
     step_scale: float
+    #: the factor on stage 1's probe rate the plan used (FIRST_STAGE_MARGIN)
+    first_stage_margin: float = 1.0
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -100,14 +105,23 @@ def probe_seconds_per_step(cfg: TrainConfig, train_sequences: Sequence, steps: i
     return out
 
 
-def fit_to_budget(cfg: TrainConfig, train_sequences: Sequence, budget_s: float,
-                  probe_steps: int = 6) -> tuple[TrainConfig, BudgetPlan]:
-    """Probe, decide, and return the (possibly shortened) config with what was measured."""
+def fit_to_budget(cfg: TrainConfig, train_sequences: Sequence, budget_s: float, probe_steps: int = 6,
+                  first_stage_margin: float = FIRST_STAGE_MARGIN) -> tuple[TrainConfig, BudgetPlan]:
+    """Probe, decide, and return the (possibly shortened) config with what was measured.
+
+    Stage 1 is planned at ``first_stage_margin`` x its probe's rate: a slow spell during it can only be
+    made up by the later stages, and at ~70 % of the time it leaves them nothing (one car run went 1.31x
+    its probe there and its later stages got 10 steps an epoch).  With :class:`BudgetGuard` the time it
+    does not use goes to the later stages."""
+    if first_stage_margin < 1:
+        raise ValueError(f"first_stage_margin must be >= 1, got {first_stage_margin}")
     sps = probe_seconds_per_step(cfg, train_sequences, probe_steps)
     steps = {s.name: planned_steps(s) for s in cfg.stages}
-    scale = step_scale(sps, steps, budget_s)
+    first = cfg.stages[0].name
+    scale = step_scale({**sps, first: sps[first] * first_stage_margin}, steps, budget_s)
     plan = BudgetPlan(budget_s=float(budget_s), seconds_per_step=sps, planned_steps=steps,
-                      predicted_s=float(sum(sps[k] * steps[k] for k in steps)), step_scale=float(scale))
+                      predicted_s=float(sum(sps[k] * steps[k] for k in steps)), step_scale=float(scale),
+                      first_stage_margin=float(first_stage_margin))
     return scale_stages(cfg, scale), plan
 
 
