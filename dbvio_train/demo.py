@@ -276,6 +276,12 @@ def make_ood_sequences(plan: DemoPlan, seed: int = 0, progress: bool = True, wor
             for kw in tqdm(specs, desc="data: render OOD", unit="seq", disable=not progress)]
 
 
+def _steps_run(cfg: Any, cuts: list[dict[str, Any]]) -> dict[str, int]:
+    """Optimiser steps each stage ran: its epochs x steps, or fewer epochs where the budget ended it early."""
+    epochs = {c["stage"]: c["after_epoch"] + 1 for c in cuts}
+    return {s.name: epochs.get(s.name, s.epochs) * (s.steps_per_epoch or 0) for s in cfg.stages}
+
+
 def _calibration(train_seqs: list, cfg, n_pairs: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """Pre-processed ``(rgb_pair, depth_pair)`` calibration inputs for int8, from training frames."""
     from dbvio_runtime.preprocess import preprocess_depth, preprocess_rgb
@@ -559,6 +565,9 @@ def _report(out: Path, plan: DemoPlan, results: dict, table: str, plots: dict[st
         refits = "".join(f" Before stage `{r['stage']}` ({r['elapsed_s']:.0f} s spent, {r['left_s']:.0f} s left, "
                          f"stage 1 ran at {r['speed']:.2f}x its probe's time) the stages left got "
                          f"{r['step_scale']:.2f} of their configured steps." for r in budget.get("refits", []))
+        refits += "".join(f" Stage `{c['stage']}` ended after epoch {c['after_epoch'] + 1} of {c['epochs']} "
+                          f"({c['elapsed_s']:.0f} s spent, {c['left_s']:.0f} s left, the later stages planned at "
+                          f"{c['later_stages_planned_s']:.0f} s)." for c in budget.get("stage_cut", []))
         lines[-1:-1] = [f"Training budget: {budget['budget_s']:.0f} s; the configured steps were predicted at "
                         f"{budget['predicted_s']:.0f} s on this machine; with stage 1 planned at "
                         f"{budget.get('first_stage_margin', 1.0):.2f}x its probe's time, every stage was planned at "
@@ -689,12 +698,13 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
         left_s = plan.budget_s - (time.perf_counter() - t0) - plan.reserve_s
         configured = cfg
         cfg, budget = fit_to_budget(cfg, train_seqs, left_s)
-        guard = BudgetGuard(configured, budget, started=t)  # re-fits the later stages to the time left, once
+        guard = BudgetGuard(configured, budget, started=t, planned=cfg)  # ends stage 1 early / re-fits the rest
         timings["train_probe"] = time.perf_counter() - t
         if progress:
             print(f"training budget {left_s:.0f} s: predicted {budget.predicted_s:.0f} s for the configured steps, "
                   f"step scale {budget.step_scale:.2f}")
-    result = train(cfg, out / "train", train_sequences=train_seqs, progress=progress, before_stage=guard)
+    result = train(cfg, out / "train", train_sequences=train_seqs, progress=progress, before_stage=guard,
+                   end_stage_early=guard.end_stage_early if guard is not None else None)
     cfg = result.config  # the steps the stages ran
     model = result.model.eval()
     timings["train"] = time.perf_counter() - t
@@ -793,8 +803,9 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     results: dict[str, Any] = {"plan": asdict(plan), "commit": commit, "timings_s": timings,
                                "depth_source": depth_source,
                                "held_out_sequences": [s.name for s in test_seqs],
-                               "training_budget": {**budget.to_dict(), "refits": guard.to_dict()} if budget else None,
-                               "steps_per_stage": {s.name: s.epochs * (s.steps_per_epoch or 0) for s in cfg.stages},
+                               "training_budget": {**budget.to_dict(), "refits": guard.to_dict(),
+                                                   "stage_cut": guard.cuts} if budget else None,
+                               "steps_per_stage": _steps_run(cfg, guard.cuts if guard is not None else []),
                                "environment": _environment(), "preset": plan.preset,
                                "imu_units": {s.name: s.imu_errors for s in test_seqs},
                                "static": _static_results(static), "world": world_info,

@@ -24,7 +24,7 @@ def test_quick_demo_end_to_end(tmp_path):
     assert set(budget["seconds_per_step"]) == set(results["steps_per_stage"]) == {"frontend", "dual_age", "no_db"}
     assert results["steps_per_stage"] == {"frontend": 3, "dual_age": 2, "no_db": 2}
     # the guard re-fitted the later stages once, after stage 1, and with the time left kept their steps
-    assert [r["stage"] for r in budget["refits"]] == ["dual_age"]
+    assert [r["stage"] for r in budget["refits"]] == ["dual_age"] and budget["stage_cut"] == []
     assert all(r["step_scale"] == 1.0 and r["left_s"] > 3000 and r["speed"] > 0 for r in budget["refits"])
     assert "Before stage `dual_age`" in (out / "report.md").read_text()
     assert results["environment"]["physical_cores"] >= 1

@@ -299,6 +299,46 @@ def test_budget_guard_refits_the_stages_left_once_to_the_time_left():
     assert g.to_dict()[0]["step_scale"] == 0.0
 
 
+def test_budget_guard_ends_stage_one_early_when_another_epoch_would_eat_the_later_stages_time():
+    from dbvio_train.train.budget import BudgetGuard, BudgetPlan
+
+    planned = TrainConfig.from_dict(tiny_raw(stages=[
+        {"name": "frontend", "decoder": "single", "epochs": 4, "steps_per_epoch": 100, "lr_schedule": [[0, 1e-3]]},
+        {"name": "dual_age", "decoder": "dual", "freeze_frontend": True, "epochs": 2, "steps_per_epoch": 50,
+         "lr_schedule": [[0, 1e-3]]}]))
+    plan = BudgetPlan(budget_s=250.0, seconds_per_step={"frontend": 0.5, "dual_age": 0.2},
+                      planned_steps={"frontend": 400, "dual_age": 100}, predicted_s=220.0, step_scale=1.0)
+    now = [0.0]
+    guard = BudgetGuard(planned, plan, started=0.0, clock=lambda: now[0], planned=planned)
+    now[0] = 60.0  # one epoch in 60 s: 190 s left, another epoch still leaves the 20 s the later stage needs
+    assert guard.end_stage_early(0, 0) is False
+    now[0] = 200.0  # three epochs at 66.7 s each: 50 s left, another epoch would leave none
+    assert guard.end_stage_early(0, 2) is True
+    assert guard.end_stage_early(1, 0) is False  # only stage 1 is ever ended
+    (cut,) = guard.cuts
+    assert cut["stage"] == "frontend" and cut["after_epoch"] == 2 and cut["epochs"] == 4
+    assert cut["left_s"] == pytest.approx(50.0) and cut["later_stages_planned_s"] == pytest.approx(20.0)
+    assert BudgetGuard(planned, plan, started=0.0, clock=lambda: 1e9).end_stage_early(0, 0) is False  # no plan given
+
+
+def test_end_stage_early_starts_the_next_stage_and_a_resume_goes_there(cfg, sequences, tmp_path):
+    raw = tiny_raw()
+    raw["stages"][0] = dict(raw["stages"][0], epochs=3, steps_per_epoch=1)
+    two = TrainConfig.from_dict(raw)
+    calls = []
+
+    def end(index, epoch):
+        calls.append((index, epoch))
+        return index == 0
+
+    res = train(two, tmp_path / "a", sequences, progress=False, end_stage_early=end)
+    assert calls == [(0, 0), (1, 0)]  # after every epoch but a stage's last
+    assert [r["stage"] for r in res.history] == ["frontend", "dual_age", "dual_age"] and res.finished
+    assert (tmp_path / "a" / "checkpoints" / "stage_frontend.pt").is_file()
+    ckpt = load_checkpoint_dict(tmp_path / "a" / "checkpoints" / "stage_frontend.pt")
+    assert (ckpt["stage"], ckpt["epoch"], ckpt["batch"], ckpt["step"]) == (1, 0, 0, 1)  # a resume starts stage 2
+
+
 def test_before_stage_changes_the_later_stages_steps_and_nothing_else(cfg, sequences, tmp_path):
     import dataclasses
 

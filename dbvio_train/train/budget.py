@@ -147,13 +147,34 @@ class BudgetGuard:
     ``configured``: the config as written (before :func:`fit_to_budget` shortened it); the stages
     left are re-scaled from it, so a fast first stage gives the later ones their steps back.
     ``started``: the clock reading at which the budget's time began (before the probe ran).
+    ``planned``: the config :func:`fit_to_budget` returned; with it :meth:`end_stage_early` (for
+    ``train(end_stage_early=...)``) ends stage 1 at an epoch boundary when another of its epochs would
+    leave the later stages less than their planned time -- a slow spell beyond the margin then costs
+    stage 1 its last epochs instead of leaving the later stages 10 steps an epoch.
     Re-fits at its first call only (see the module docstring); later calls keep the config.
     """
 
     def __init__(self, configured: TrainConfig, plan: BudgetPlan, started: float,
-                 clock: Callable[[], float] = time.perf_counter) -> None:
+                 clock: Callable[[], float] = time.perf_counter, planned: TrainConfig | None = None) -> None:
         self.configured, self.plan, self.started, self.clock = configured, plan, float(started), clock
+        self.planned = planned
         self.refits: list[StageRefit] = []
+        self.cuts: list[dict[str, Any]] = []
+
+    def end_stage_early(self, index: int, epoch: int) -> bool:
+        """Whether stage ``index`` ends after its epoch ``epoch`` (only the first stage is ever ended)."""
+        if index != 0 or self.planned is None:
+            return False
+        elapsed = self.clock() - self.started
+        epoch_s = elapsed / (epoch + 1)  # the probe's seconds included: errs towards ending
+        rest_s = sum(self.plan.seconds_per_step[s.name] * planned_steps(s) for s in self.planned.stages[1:])
+        left = self.plan.budget_s - elapsed
+        if left - epoch_s >= rest_s:
+            return False
+        self.cuts.append({"stage": self.planned.stages[0].name, "after_epoch": int(epoch),
+                          "epochs": int(self.planned.stages[0].epochs), "elapsed_s": float(elapsed),
+                          "left_s": float(left), "epoch_s": float(epoch_s), "later_stages_planned_s": float(rest_s)})
+        return True
 
     def __call__(self, index: int, cfg: TrainConfig) -> TrainConfig:
         """The config for stages ``index`` on (called before each stage after the first one run)."""

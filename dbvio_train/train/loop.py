@@ -88,6 +88,7 @@ def train(
     stop_after_steps: int | None = None,
     val_sequences: TypingSequence | None = None,
     before_stage: Callable[[int, TrainConfig], TrainConfig] | None = None,
+    end_stage_early: Callable[[int, int], bool] | None = None,
 ) -> TrainResult:
     """Train ``train_cfg``'s stages; checkpoints and ``metrics.csv`` go to ``out_dir``.
 
@@ -101,6 +102,9 @@ def train(
     starts after another ran in this call (not before the first one, nor on resume); it may return ``cfg`` with other ``steps_per_epoch`` for
     stages ``index`` on and nothing else (:class:`~dbvio_train.train.budget.BudgetGuard` does).
     Checkpoints then record that config: resume with it.
+    ``end_stage_early(index, epoch)``: called (rank 0) after each epoch of a stage but its last; True ends
+    the stage there and starts the next (its LR schedule's later epochs are skipped).  A wall-clock
+    decision, so a run that used it does not resume to the same curve; the budgeted demo uses it.
     Under ``torchrun`` each rank calls this; rank 0 writes files.
     """
     from dbvio_train.model import DBVIO
@@ -151,7 +155,7 @@ def train(
             ctx=ctx, cfg=train_cfg, model=model, items=items, device=device,
             log=MetricsLog(out_dir, ctx.is_main, keep_up_to_step=step if ckpt is not None else 0),
             checkpoints=CheckpointPolicy(ckpt_dir, train_cfg.checkpoint_every_steps, stop_after_steps),
-            validator=validator, progress=progress,
+            validator=validator, progress=progress, end_early=end_stage_early,
         )
         results, run = _run_stages(run, position, step, meta, ckpt, before_stage)
         finished = not (results and results[-1].stopped)

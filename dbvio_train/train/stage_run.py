@@ -14,6 +14,8 @@ Position bookkeeping: a checkpoint stores the *next* thing to do -- ``stage`` in
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import logging
 import math
 import time
@@ -89,6 +91,9 @@ class TrainingRun:
     checkpoints: CheckpointPolicy
     validator: Validator | None = None
     progress: bool = False
+    #: ``end_early(stage_index, epoch) -> bool`` after each epoch but the last: True ends the stage there
+    #: (the next one starts); see ``train(end_stage_early=...)``
+    end_early: Callable[[int, int], bool] | None = None
 
 
 @dataclass(frozen=True)
@@ -276,10 +281,20 @@ def run_stage(sr: StageRun) -> StageResult:
                 _save(sr, sr.position_after(epoch, sr.steps_per_epoch), step, result(False))
             if improved and run.ctx.is_main:
                 run.checkpoints.keep(f"best_{stage.name}.pt")
+            if run.end_early is not None and epoch + 1 < stage.epochs and _ends_early(run, sr.index, epoch):
+                timing["epochs_run"] = float(epoch + 1)
+                _save(sr, Position(sr.index + 1, 0, 0), step, result(False))  # a resume starts the next stage
+                return result(False)
     finally:
         if bar is not None:
             bar.close()
     return result(False)
+
+
+def _ends_early(run: TrainingRun, index: int, epoch: int) -> bool:
+    """``run.end_early`` as rank 0 answers it (its clock), the same on every rank."""
+    mine = bool(run.end_early(index, epoch)) if run.ctx.is_main else None
+    return bool(ddp_mod.all_gather_objects(run.ctx, mine)[0])
 
 
 def train_step(sr: StageRun, batch: dict[str, torch.Tensor]) -> dict[str, float]:
