@@ -99,8 +99,9 @@ def train(
     ``stop_after_steps``: stop (with a checkpoint) once the global step count reaches it --
     an interruption on purpose, used by tests and by time-sliced jobs.
     ``before_stage(index, cfg)``: called (on rank 0; the others take its answer) before each stage that
-    starts after another ran in this call (not before the first one, nor on resume); it may return ``cfg`` with other ``steps_per_epoch`` for
-    stages ``index`` on and nothing else (:class:`~dbvio_train.train.budget.BudgetGuard` does).
+    starts after another ran in this call (not before the first one, nor on resume); it may return
+    ``cfg`` with other ``steps_per_epoch`` for stages ``index`` on and nothing else
+    (:class:`~dbvio_train.train.budget.BudgetGuard` does).
     Checkpoints then record that config: resume with it.
     ``end_stage_early(index, epoch)``: called (rank 0) after each epoch of a stage but its last; True ends
     the stage there and starts the next (its LR schedule's later epochs are skipped).  A wall-clock

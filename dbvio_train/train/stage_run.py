@@ -282,7 +282,6 @@ def run_stage(sr: StageRun) -> StageResult:
             if improved and run.ctx.is_main:
                 run.checkpoints.keep(f"best_{stage.name}.pt")
             if run.end_early is not None and epoch + 1 < stage.epochs and _ends_early(run, sr.index, epoch):
-                timing["epochs_run"] = float(epoch + 1)
                 _save(sr, Position(sr.index + 1, 0, 0), step, result(False))  # a resume starts the next stage
                 return result(False)
     finally:
