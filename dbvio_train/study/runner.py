@@ -204,8 +204,9 @@ class StudyRunner:
         self._log(f"front-end {fe} seed {seed}: {self.budget.frontend_steps} steps")
         t = time.perf_counter()
         res = _train(cfg, out, train_seqs, self.progress)
-        check_steps(f"front-end {fe} seed {seed}", steps_done(res), self.stage1.epochs * self.stage1.steps_per_epoch)
-        info = {"frontend": fe, "seed": seed, "steps": steps_done(res),
+        done = steps_done(res)  # reads the checkpoint: once
+        check_steps(f"front-end {fe} seed {seed}", done, self.stage1.epochs * self.stage1.steps_per_epoch)
+        info = {"frontend": fe, "seed": seed, "steps": done,
                 "wall_s": time.perf_counter() - t, "commit": self.commit}
         _write_json(info_path, info)
         return res.checkpoint_path, info
@@ -246,9 +247,9 @@ class StudyRunner:
         t = time.perf_counter()
         res = _train(cfg, self.out / "rows" / row.key / f"seed{seed}", train_seqs, self.progress)
         train_s = time.perf_counter() - t
-        check_steps(f"row vsvio seed {seed}", steps_done(res), stage.epochs * stage.steps_per_epoch)
-        return self._finish(row, seed, res.model.eval(), test_seqs, train_s,
-                            {"frontend": 0, "row": steps_done(res)}, 0.0)
+        done = steps_done(res)
+        check_steps(f"row vsvio seed {seed}", done, stage.epochs * stage.steps_per_epoch)
+        return self._finish(row, seed, res.model.eval(), test_seqs, train_s, {"frontend": 0, "row": done}, 0.0)
 
     def _finish(self, row: Row, seed: int, model, test_seqs: list, train_s: float, steps: dict,
                 frontend_s: float) -> dict:
