@@ -199,3 +199,29 @@ def test_a_budget_the_data_cannot_hold_is_said_where_it_happens():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         check_steps("row full seed 0", 600, 600)
+
+
+def test_a_budget_one_pass_cannot_hold_gets_more_epochs_with_the_schedule_stretched():
+    """The car study asked for 1 800 decoder steps in the config's 3 epochs of at most 259 batches and
+    ran 777: the stage now gets 7 epochs of 258 and its LR drop moves from epoch 2 of 3 to 5 of 7."""
+    _, s2 = get_preset("car").stages(BUDGETS["study"])
+    assert (s2.epochs, s2.lr_schedule) == (3, ((0, 1e-3), (2, 2e-4)))
+    capped = spread(s2, 1800, max_steps_per_epoch=259)
+    assert capped.epochs == 7 and capped.steps_per_epoch == 258 and capped.epochs * capped.steps_per_epoch >= 1800
+    assert capped.lr_schedule == ((0, 1e-3), (5, 2e-4))
+    assert spread(s2, 600, max_steps_per_epoch=259) == spread(s2, 600)  # fits: unchanged
+    with pytest.raises(Exception, match="hold >= 1 batch"):
+        spread(s2, 1800, max_steps_per_epoch=0)
+
+
+def test_batches_per_pass_counts_the_windows_the_dataset_makes():
+    from types import SimpleNamespace
+
+    from dbvio_train.data.synthetic import make_sequence
+    from dbvio_train.data.windows import VioWindowDataset
+    from dbvio_train.study.runner import batches_per_pass
+
+    seqs = [make_sequence("car", seconds=s, seed=i, height=16, width=32) for i, s in enumerate((2.0, 3.0))]
+    cfg = SimpleNamespace(seq_len=4, batch_size=3, data=SimpleNamespace(stride=2))
+    ds = VioWindowDataset(seqs, seq_len=4, stride=2, k=10, height=16, width=32, use_depth=False)
+    assert batches_per_pass(cfg, seqs) == -(-len(ds) // 3)

@@ -170,6 +170,12 @@ class FrameCache:
         return self.load(key)
 
 
+def window_starts(n_frames: int, seq_len: int, stride: int) -> range:
+    """First frames of the windows a sequence of ``n_frames`` holds: the dataset's index, and what a
+    planner counts to know how many batches one pass over the data is (the study's epoch capacity)."""
+    return range(0, int(n_frames) - int(seq_len) + 1, int(stride))
+
+
 def _u8_from_preprocessed(x: NDArray[np.float32]) -> NDArray[np.uint8]:
     """Invert ``preprocess_rgb``'s affine map exactly (its input was uint8) to store 4x smaller."""
     return np.rint((x - np.float32(RGB_OFFSET)) / np.float32(RGB_SCALE)).astype(np.uint8)
@@ -220,10 +226,8 @@ class VioWindowDataset(Dataset):
         order = [(i + rank) % len(self.sequences) for i in range(len(self.sequences))] if self.sequences else []
         arrays: dict[int, _SeqArrays] = {i: self._prepare(self.sequences[i]) for i in order}
         self._arrays = [arrays[i] for i in range(len(self.sequences))]
-        self.index: list[tuple[int, int]] = []
-        for si, s in enumerate(self.sequences):
-            for start in range(0, len(s) - self.seq_len + 1, self.stride):
-                self.index.append((si, start))
+        self.index: list[tuple[int, int]] = [(si, start) for si, s in enumerate(self.sequences)
+                                             for start in window_starts(len(s), self.seq_len, self.stride)]
         if not self.index:
             raise InputError(f"no sequence has {self.seq_len} frames; lengths {[len(s) for s in self.sequences]}")
 

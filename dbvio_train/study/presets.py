@@ -97,8 +97,9 @@ class StudyPreset:
 
         return load_config(REPO_CONFIGS / self.config_name)
 
-    def stages(self, budget: Budget) -> tuple[Any, Any]:
-        """``(stage 1, row stage)`` of the config with the budget's steps spread over their epochs.
+    def stages(self, budget: Budget, max_steps_per_epoch: int | None = None) -> tuple[Any, Any]:
+        """``(stage 1, row stage)`` of the config with the budget's steps spread over their epochs
+        (more epochs where one pass over the data, ``max_steps_per_epoch`` batches, cannot hold them).
 
         The row stage is the config's first frozen-front-end stage with the AGE input on: every row
         trains its whole decoder in that one stage (the MAV config's separate no-AGE / AGE stages
@@ -111,15 +112,28 @@ class StudyPreset:
         s1, s2 = cfg.stages[0], cfg.stages[1]
         if s1.freeze_frontend or not s2.freeze_frontend:
             raise StudyConfigError(f"{self.config_name}: stage 1 must train the front-end and stage 2 freeze it")
-        return spread(s1, budget.frontend_steps), dataclasses.replace(spread(s2, budget.row_steps), use_age=True)
+        return (spread(s1, budget.frontend_steps, max_steps_per_epoch),
+                dataclasses.replace(spread(s2, budget.row_steps, max_steps_per_epoch), use_age=True))
 
 
-def spread(stage, steps: int):
-    """``stage`` running ``steps`` optimiser steps: as many per epoch as fit its epochs (>= 1 each)."""
+def spread(stage, steps: int, max_steps_per_epoch: int | None = None):
+    """``stage`` running ``steps`` optimiser steps: as many per epoch as fit its epochs (>= 1 each).
+
+    An epoch is at most one pass over the training windows (``max_steps_per_epoch`` batches), so a
+    budget that its epochs cannot hold gets more epochs instead of being capped, with the LR
+    milestones stretched by the same factor: the schedule keeps its shape and the row runs the steps
+    the budget names.
+    """
     epochs = min(stage.epochs, steps)
     kept = tuple((e, lr) for e, lr in stage.lr_schedule if e < epochs)
-    return dataclasses.replace(stage, epochs=epochs, steps_per_epoch=max(1, math.ceil(steps / epochs)),
-                               lr_schedule=kept)
+    per_epoch = max(1, math.ceil(steps / epochs))
+    if max_steps_per_epoch is not None and per_epoch > max_steps_per_epoch:
+        if max_steps_per_epoch < 1:
+            raise StudyConfigError(f"stage {stage.name!r}: an epoch must hold >= 1 batch, got {max_steps_per_epoch}")
+        longer = math.ceil(steps / max_steps_per_epoch)
+        kept = tuple((round(e * longer / epochs), lr) for e, lr in kept)  # strictly increasing: longer > epochs
+        epochs, per_epoch = longer, math.ceil(steps / longer)
+    return dataclasses.replace(stage, epochs=epochs, steps_per_epoch=per_epoch, lr_schedule=kept)
 
 
 def _demo_plan(name: str) -> Callable[[], Any]:

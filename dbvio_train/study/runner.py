@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from pathlib import Path
 from typing import Any
@@ -119,6 +120,14 @@ def check_steps(what: str, done: int, wanted: int) -> None:
                       "the training windows); the row records the steps it ran", RuntimeWarning, stacklevel=2)
 
 
+def batches_per_pass(cfg, train_seqs: list) -> int:
+    """Batches in one pass over the training windows of ``train_seqs``: what an epoch can hold."""
+    from dbvio_train.data.windows import window_starts
+
+    windows = sum(len(window_starts(len(s), cfg.seq_len, cfg.data.stride)) for s in train_seqs)
+    return max(1, math.ceil(windows / cfg.batch_size))
+
+
 def steps_done(result) -> int:
     """Optimiser steps a finished training ran: its checkpoint's count (the metrics log keeps only
     every ``log_every_steps``-th step)."""
@@ -155,6 +164,8 @@ class StudyRunner:
 
         self.preset, self.out, self.budget, self.progress = preset, Path(out), budget, progress
         self.base = preset.train_config()
+        #: the planned stages (the config's epochs); a training runs them refitted to the data
+        #: (:meth:`fitted_stages`), with more epochs where one pass cannot hold the budget's steps
         self.stage1, self.row_stage = preset.stages(budget)
         self.data = StudyData(preset, progress, self.out)
         self.commit = git_commit() or ""
@@ -191,6 +202,10 @@ class StudyRunner:
         if self.progress:
             print(f"[dbvio-study] {msg}", flush=True)
 
+    def fitted_stages(self, train_seqs: list) -> tuple[Any, Any]:
+        """``(stage 1, row stage)`` with the budget's steps, as many epochs as the data needs to hold them."""
+        return self.preset.stages(self.budget, batches_per_pass(self.base, train_seqs))
+
     # ------------------------------------------------------------------ learned rows
     def frontend(self, fe: str, depth: str, dgf: bool, seed: int) -> tuple[Path, dict]:
         """The stage-1 checkpoint of front-end ``fe`` for ``seed`` (trained once, read back after)."""
@@ -200,12 +215,13 @@ class StudyRunner:
         if info_path.is_file() and final.is_file():
             return final, json.loads(info_path.read_text())
         train_seqs, _ = self.data.get(depth)
-        cfg = _train_config(self.base, {**FRONTEND_SCAFFOLD, "use_dgf": dgf}, (self.stage1,), seed)
-        self._log(f"front-end {fe} seed {seed}: {self.budget.frontend_steps} steps")
+        stage1, _ = self.fitted_stages(train_seqs)
+        cfg = _train_config(self.base, {**FRONTEND_SCAFFOLD, "use_dgf": dgf}, (stage1,), seed)
+        self._log(f"front-end {fe} seed {seed}: {self.budget.frontend_steps} steps in {stage1.epochs} epochs")
         t = time.perf_counter()
         res = _train(cfg, out, train_seqs, self.progress)
         done = steps_done(res)  # reads the checkpoint: once
-        check_steps(f"front-end {fe} seed {seed}", done, self.stage1.epochs * self.stage1.steps_per_epoch)
+        check_steps(f"front-end {fe} seed {seed}", done, stage1.epochs * stage1.steps_per_epoch)
         info = {"frontend": fe, "seed": seed, "steps": done,
                 "wall_s": time.perf_counter() - t, "commit": self.commit}
         _write_json(info_path, info)
@@ -221,10 +237,11 @@ class StudyRunner:
         dgf = row.switches[1]
         fe_path, fe_info = self.frontend(row.frontend, row.depth, dgf, seed)
         overrides = row.model_overrides()
-        stage = dataclasses.replace(self.row_stage, decoder="dual" if overrides["use_db"] else "single",
+        stage = dataclasses.replace(self.fitted_stages(train_seqs)[1], decoder="dual" if overrides["use_db"] else "single",
                                     age_init=row.age_init, use_age=row.attitude_input)
         cfg = _train_config(self.base, overrides, (stage,), seed, init_frontend=fe_path)
-        self._log(f"row {row.key} seed {seed}: {self.budget.row_steps} decoder steps on front-end {row.frontend}")
+        self._log(f"row {row.key} seed {seed}: {self.budget.row_steps} decoder steps in {stage.epochs} epochs on "
+                  f"front-end {row.frontend}")
         t = time.perf_counter()
         res = _train(cfg, self.out / "rows" / row.key / f"seed{seed}", train_seqs, self.progress)
         train_s = time.perf_counter() - t
@@ -240,8 +257,10 @@ class StudyRunner:
         base = self.base.model_config()
         model = {"preset": self.base.model.get("preset", "small"), **ModelConfig.vsvio(base).to_dict()}
         # as many steps as a row's front-end and decoder stages together ran (to within one per epoch)
-        steps = sum(st.epochs * st.steps_per_epoch for st in (self.stage1, self.row_stage))
-        stage = dataclasses.replace(spread(self.stage1, steps), name="vsvio", decoder="single")
+        fitted = self.fitted_stages(train_seqs)
+        steps = sum(st.epochs * st.steps_per_epoch for st in fitted)
+        stage = dataclasses.replace(spread(self.base.stages[0], steps,
+                                           batches_per_pass(self.base, train_seqs)), name="vsvio", decoder="single")
         cfg = _train_config(self.base, model, (stage,), seed)
         self._log(f"row vsvio seed {seed}: {steps} steps end to end")
         t = time.perf_counter()
