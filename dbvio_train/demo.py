@@ -617,7 +617,7 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     ``budget_s``: the demo's wall-clock budget (-1: the plan's; None: no budget, train every
     configured step).
 
-    ``world``: ``"default"`` or ``"wide"`` (:mod:`dbvio_train.demo_world`: the wider world, its
+    ``world``: ``"default"``, ``"wide"`` or ``"mixed"`` (:mod:`dbvio_train.demo_world`: the wider world, its
     monocular-like depth, and an out-of-distribution held-out set in results.json ``ood``);
     ``wide_without``: wide-world components left at the default world's setting
     (:data:`dbvio_train.demo_world.WIDE_COMPONENTS`), to find which one a failure comes from.
@@ -653,9 +653,9 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
 
     wide_without = tuple(sorted(set(wide_without)))
     check_world(world, wide_without)
-    if world == "wide":
+    if world in ("wide", "mixed"):
         if depth_source != "rendered":
-            raise ConfigError("--world wide brings its own depth (monocular-like); the imaging chain renders no "
+            raise ConfigError(f"--world {world} brings its own depth (monocular-like); the imaging chain renders no "
                              "right camera, so --depth-source stereo is not supported with it")
         from dataclasses import replace
 

@@ -12,7 +12,7 @@ import sys
 
 from dbvio_train import demo
 from dbvio_train.demo_peers import run_peers
-from dbvio_train.demo_world import WIDE_COMPONENTS
+from dbvio_train.demo_world import WIDE_COMPONENTS, WORLDS
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -22,12 +22,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="the CI-sized run (tiny data and model, a few steps)")
     ap.add_argument("--preset", choices=("car", "mav"), default="car",
                     help="car: KITTI-like drives (default); mav: EuRoC-like flights, the paper's three EuRoC stages")
-    ap.add_argument("--world", choices=("default", "wide"), default="default",
+    ap.add_argument("--world", choices=WORLDS, default="default",
                     help="default: the first demo's world; wide: randomised appearance, sensor and imaging chain, "
                          "stops, the platform's IMU unit, monocular-like depth, plus an out-of-distribution "
-                         "held-out set (transfer gap in the report)")
+                         "held-out set (transfer gap in the report); mixed: wide, but every second training "
+                         "sequence with the default world's images")
     ap.add_argument("--wide-without", nargs="+", default=[], metavar="COMPONENT", choices=WIDE_COMPONENTS,
-                    help="with --world wide: leave these components as in the default world "
+                    help="with --world wide or mixed: leave these components as in the default world "
                          f"({', '.join(WIDE_COMPONENTS)}), to find which one a failure of the wide world comes from")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quiet", action="store_true", help="no progress bars / table on stdout")

@@ -20,6 +20,14 @@ the clean world's shortcuts:
   (:data:`WIDE_DEPTH`, the study's ``mono`` row).  Stereo is not offered: the imaging chain
   renders one camera (``make_sequence`` refuses ``imaging`` with a right camera).
 
+``mixed`` is ``wide`` except that every second training sequence keeps the default world's
+images (appearance and imaging chain; its motion, IMU unit and depth stay wide), so that half the
+data shows motion in clean frames.  The wide-trained model memorised its 14 training sequences
+(each its own camera, imaging chain and appearance) and drove the held-out ones at a speed prior,
+while the default-trained model measured motion on the same wide held-out frames: ``mixed`` tests
+whether clean sequences beside the wide ones teach that measurement.  Its held-out sets are the
+wide world's.
+
 ``without`` (``dbvio-demo --world wide --wide-without depth imu``) leaves named components of the
 wide world at their default-world setting (:data:`WIDE_COMPONENTS`), so that a failure of the wide
 world can be traced to the component that causes it, one training run per component.
@@ -41,12 +49,14 @@ import numpy as np
 from dbvio_train.data.synthetic.depth_degrade import DepthDegradation
 from dbvio_train.errors import ConfigError
 
-WORLDS = ("default", "wide")
+WORLDS = ("default", "wide", "mixed")
 #: what ``without`` can leave at the default world's setting
 WIDE_COMPONENTS = ("appearance", "imaging", "depth", "imu", "stops")
 #: the wide world's depth: what a monocular metric-depth network gives (the study's ``mono`` row)
 WIDE_DEPTH = DepthDegradation(relative_scale_range=(0.8, 1.25), noise_sigma=0.10, hole_fraction=0.05,
                               hole_blob_px=2.0, max_range_m=80.0)
+#: what a ``mixed`` world's clean training sequences take from the default world (how the frames look)
+CLEAN_IMAGE_KEYS = ("appearance", "imaging")
 #: every n-th generated car drive of a split (from the first) stops and waits in the wide world
 CAR_STOPS_EVERY = 3
 _PLATFORM_UNIT_SEED = 17  # + the demo seed: one IMU unit for the platform
@@ -58,14 +68,15 @@ def check_world(world: str, without: tuple[str, ...] = ()) -> None:
     bad = sorted(set(without) - set(WIDE_COMPONENTS))
     if bad:
         raise ConfigError(f"wide-world components must be among {WIDE_COMPONENTS}, got {bad}")
-    if without and world != "wide":
-        raise ConfigError(f"'without' {tuple(without)} applies to the wide world only, not {world!r}")
+    if without and world == "default":
+        raise ConfigError(f"'without' {tuple(without)} applies to the wide and mixed worlds only, not {world!r}")
 
 
 def world_specs(specs: list[tuple[str, dict[str, Any]]], preset: str, world: str,
                 seed: int = 0, without: tuple[str, ...] = ()) -> list[tuple[str, dict[str, Any]]]:
     """The demo's ``(split, make_sequence kwargs)`` in ``world`` (``default``: unchanged), the
-    components in ``without`` left as in the default world."""
+    components in ``without`` left as in the default world (``mixed``: every second training
+    sequence also without :data:`CLEAN_IMAGE_KEYS`)."""
     check_world(world, without)
     if world == "default":
         return specs
@@ -81,8 +92,11 @@ def world_specs(specs: list[tuple[str, dict[str, Any]]], preset: str, world: str
             wide.pop(key, None)
     out: list[tuple[str, dict[str, Any]]] = []
     drives = {"train": 0, "test": 0}
+    train_i = 0
     for split, kw in specs:
-        kw = {**kw, **wide}
+        clean = world == "mixed" and split == "train" and train_i % 2 == 1
+        train_i += split == "train"
+        kw = {**kw, **{k: v for k, v in wide.items() if not (clean and k in CLEAN_IMAGE_KEYS)}}
         if kw["preset"] == "car" and "stops" not in without:
             if drives[split] % CAR_STOPS_EVERY == 0:
                 kw["preset"] = "car_stops"
@@ -120,6 +134,8 @@ def world_settings(world: str, specs: list[tuple[str, dict[str, Any]]],
         "depth_degradation": None if deg is None else asdict(deg),
         "imu_errors": None if imu is None else {"model": imu.name, "platform_unit_seed": imu.unit_seed},
         "motion": motion,
+        "clean_image_train_sequences": sum(split == "train" and "imaging" not in kw for split, kw in specs)
+        if world == "mixed" else 0,
     }
 
 

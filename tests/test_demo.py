@@ -201,8 +201,30 @@ def test_wide_world_without_stops_and_bad_components():
     assert all(kw["imaging"] == "train" for _, kw in no_stops)
     with pytest.raises(ValueError, match="components"):
         dataset_specs(FULL, world="wide", without=("weather",))
-    with pytest.raises(ValueError, match="wide world only"):
+    with pytest.raises(ValueError, match="wide and mixed worlds only"):
         dataset_specs(FULL, world="default", without=("depth",))
+
+
+def test_mixed_world_keeps_every_second_training_sequences_images_clean():
+    """--world mixed: the wide world with the default world's images (appearance, imaging chain) on every
+    second training sequence; motion, IMU unit and depth stay wide there, and the held-out sets are the
+    wide world's, so a mixed run is scored on the same sequences as a wide one."""
+    from dbvio_train.demo import FULL, dataset_specs
+    from dbvio_train.demo_world import CLEAN_IMAGE_KEYS, ood_specs, world_settings
+
+    wide = dataset_specs(FULL, world="wide")
+    mixed = dataset_specs(FULL, world="mixed")
+    assert [(s, kw["seed"], kw["preset"]) for s, kw in mixed] == [(s, kw["seed"], kw["preset"]) for s, kw in wide]
+    train = [(kw_w, kw_m) for (s, kw_w), (_, kw_m) in zip(wide, mixed) if s == "train"]
+    for i, (kw_w, kw_m) in enumerate(train):
+        if i % 2:
+            assert {k: v for k, v in kw_w.items() if k not in CLEAN_IMAGE_KEYS} == kw_m
+        else:
+            assert kw_w == kw_m
+    assert [kw for s, kw in mixed if s == "test"] == [kw for s, kw in wide if s == "test"]
+    assert ood_specs(mixed, 2) == ood_specs(wide, 2)
+    assert world_settings("mixed", mixed)["clean_image_train_sequences"] == len(train) // 2
+    assert world_settings("wide", wide)["clean_image_train_sequences"] == 0
 
 
 @pytest.mark.slow
