@@ -103,8 +103,9 @@ class OdometerOptions:
     # ---- standing still (dbvio_runtime.zero_velocity): the step's motion is zero when all three agree
     #: detect standing still and hold the pose (a zero-velocity update; StepStatus.ZERO_VELOCITY)
     zero_velocity: bool = True
-    #: ... the mean gyro norm over the frame interval is below this (rad/s) ...
-    zupt_max_gyro_rad_s: float = 0.02
+    #: ... the norm of the mean angular rate over the frame interval is below this (rad/s; vibration
+    #: and noise average out, a constant bias does not: raise it for a unit whose bias is larger) ...
+    zupt_max_gyro_rad_s: float = 0.03
     #: ... the mean specific force's norm is within this of gravity (m/s^2: wide enough for the
     #: turn-on accelerometer bias of a MEMS unit, e.g. the ADIS16448's 16 mg = 0.16 m/s^2; a unit with a
     #: larger bias or scale error never passes: raise it to its datasheet figure) ...

@@ -49,6 +49,21 @@ def test_imu_at_rest_passes_and_rotation_or_acceleration_does_not():
     assert imu_still(_imu(), OPTS)
 
 
+def test_vibration_averages_out_of_the_gyro_test_and_a_slow_turn_does_not():
+    """A hovering MAV: rotor vibration (here 0.06 rad/s amplitude at 50 Hz, zero-mean over the
+    interval) plus a 0.014 rad/s bias passes; the mean of the norms (the first version) did not. A slow
+    constant turn of 0.05 rad/s, under the vibration's size, still fails."""
+    rows = _imu(n=21)
+    t = rows[:, 0]
+    vib = 0.06 * np.sin(2 * np.pi * 50.0 * t)[:, None] * np.array([1.0, -0.7, 0.4])
+    rows[:, 1:4] = vib + np.array([0.01, -0.01, 0.0])
+    assert np.linalg.norm(rows[:, 1:4], axis=1).mean() > OPTS.zupt_max_gyro_rad_s  # the old statistic fails
+    assert imu_still(rows, OPTS)
+    turning = rows.copy()
+    turning[:, 3] += 0.05
+    assert not imu_still(turning, OPTS)
+
+
 def test_corner_disparity_measures_image_motion_in_pixels():
     img = _texture()
     frame = img[:, :, :128]
