@@ -40,8 +40,8 @@ lstm_layers = 1
 [[stages]]
 name = "frontend"
 decoder = "single"
-epochs = 1
-steps_per_epoch = 2
+epochs = 2
+steps_per_epoch = 1
 lr_schedule = [[0, 1e-3]]
 [[stages]]
 name = "dual_age"
@@ -59,9 +59,18 @@ import torch
 torch.set_num_threads(1)
 from dbvio_train.train.config import TrainConfig
 from dbvio_train.train.loop import train
+from dataclasses import replace
 cfg = TrainConfig.from_dict(json.loads(Path(sys.argv[1]).read_text()))
 out = Path(sys.argv[2])
-res = train(cfg, out, progress=False)
+rank = int(sys.argv[3])
+
+# budget hooks that answer differently per rank (as two clocks would): every rank must run rank 0's answer
+def before_stage(index, cfg):
+    stages = list(cfg.stages)
+    stages[index] = replace(stages[index], steps_per_epoch=3 if rank == 0 else 1)
+    return replace(cfg, stages=tuple(stages))
+
+res = train(cfg, out, progress=False, before_stage=before_stage, end_stage_early=lambda i, e: rank != 0)
 torch.save(res.model.state_dict(), out / f"rank{sys.argv[3]}.pt")
 """
 
@@ -105,7 +114,8 @@ def test_two_gloo_ranks_keep_identical_parameters(tmp_path):
     for k in p0:
         assert torch.equal(p0[k], p1[k]), k
     ckpt = load_checkpoint_dict(out / "checkpoints" / "final.pt")
-    assert ckpt["meta"]["world_size"] == 2 and ckpt["step"] == 3
+    # 2 + 3 steps: rank 0's budget answers (3 steps in stage 2, no early end), not rank 1's (1 step, end early)
+    assert ckpt["meta"]["world_size"] == 2 and ckpt["step"] == 5
     assert len(ckpt["rng_per_rank"]) == 2
     for k in p0:
         assert torch.equal(ckpt["model"][k], p0[k]), k
@@ -116,7 +126,7 @@ def test_two_gloo_ranks_keep_identical_parameters(tmp_path):
     init = DBVIO(cfg.model_config()).state_dict()
     assert any(not torch.equal(init[k], p0[k]) for k in p0 if k.startswith("branch_"))
     # only rank 0 writes the log: one row per step
-    assert (out / "metrics.csv").read_text().count("\n") == 1 + 3
+    assert (out / "metrics.csv").read_text().count("\n") == 1 + 5
 
 
 @pytest.mark.slow

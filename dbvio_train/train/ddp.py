@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator, TypeVar
 
 import torch
 import torch.distributed as dist
 from torch.utils.data import DistributedSampler
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -65,6 +67,12 @@ def all_gather_objects(ctx: DistContext, obj: Any) -> list[Any]:
     out: list[Any] = [None] * ctx.world_size
     dist.all_gather_object(out, obj)
     return out
+
+
+def from_rank0(ctx: DistContext, decide: Callable[[], T]) -> T:
+    """``decide()`` as rank 0 answers it, the same on every rank (the other ranks do not call it):
+    for decisions that read rank 0's clock (the training budget), so that every rank runs the same steps."""
+    return all_gather_objects(ctx, decide() if ctx.is_main else None)[0]
 
 
 def broadcast_buffers(ctx: DistContext, module: torch.nn.Module) -> None:

@@ -183,8 +183,7 @@ def _run_stages(run: TrainingRun, position: Position, step: int, meta: dict[str,
     for index in range(position.stage, len(run.cfg.stages)):
         here = index == position.stage
         if before_stage is not None and not here:
-            # rank 0 decides (its clock), every rank runs the same steps
-            new = ddp_mod.all_gather_objects(run.ctx, before_stage(index, run.cfg) if run.ctx.is_main else None)[0]
+            new = ddp_mod.from_rank0(run.ctx, lambda: before_stage(index, run.cfg))
             check_steps_only_change(run.cfg, new, index)
             run = replace(run, cfg=new)
         stage = run.cfg.stages[index]

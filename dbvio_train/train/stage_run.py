@@ -292,8 +292,7 @@ def run_stage(sr: StageRun) -> StageResult:
 
 def _ends_early(run: TrainingRun, index: int, epoch: int) -> bool:
     """``run.end_early`` as rank 0 answers it (its clock), the same on every rank."""
-    mine = bool(run.end_early(index, epoch)) if run.ctx.is_main else None
-    return bool(ddp_mod.all_gather_objects(run.ctx, mine)[0])
+    return bool(ddp_mod.from_rank0(run.ctx, lambda: bool(run.end_early(index, epoch))))
 
 
 def train_step(sr: StageRun, batch: dict[str, torch.Tensor]) -> dict[str, float]:
