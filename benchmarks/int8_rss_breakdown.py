@@ -20,14 +20,10 @@ Modes:
   and drops its mapped weight pages: :mod:`dbvio_runtime.openvino_backend`); ``memory-first``:
   ``backend="onnxruntime", int8_conv="qlinearconv"`` (no OpenVINO); ``ov-onnx``: the graphs the
   choice cache puts on OpenVINO compiled from their ONNX files (the default before the IR cache);
-* ``ov-ir``, ``ov-ir-release``, ``ov-ir-cache-release`` (the probes that led to the IR cache): the
-  graphs the choice cache puts on OpenVINO are compiled from a batch-fixed OpenVINO IR
-  (``.xml``/``.bin``, written once by the warm-up run), which OpenVINO memory-maps instead of
-  holding the ONNX-converted constants in the heap; ``-release`` then drops the mapped weight
-  pages (``madvise(MADV_DONTNEED)`` on the read-only mappings of that file: the CPU plugin holds
-  its own repacked copy and did not touch them again in these runs; a page read later would
-  come back from the file); ``-cache`` adds OpenVINO's model cache (``CACHE_DIR``, the second
-  load imports the compiled blob, which is mapped and released the same way);
+* the probes that led to the IR cache (``ov-ir``, ``ov-ir-release``, ``ov-ir-cache-release``:
+  batch-fixed IR files, their weight pages dropped, OpenVINO's ``CACHE_DIR``) are in this script
+  at ``e8995f6``, which recorded ``int8-rss-breakdown-avx512vnni-noamx``; the runtime does what
+  they found (``IrCache``, ``drop_mapped_pages``), so ``default`` measures it;
 * ``+arena2`` after any mode: ``MALLOC_ARENA_MAX=2`` in the child's environment.
 
 ``--compare``: one more process steps the default odometer and one whose OpenVINO graphs are
@@ -39,24 +35,20 @@ runs are one process each, not a comparison.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
 import os
 import re
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-MODES = ("default", "memory-first", "ov-onnx", "ov-ir", "ov-ir-release", "ov-ir-cache-release")
-DEFAULT_RUNS = ("default", "default+arena2", "memory-first", "ov-ir", "ov-ir-release", "ov-ir-cache-release",
-                "ov-ir-cache-release+arena2")
-MADV_DONTNEED = 4
+MODES = ("default", "memory-first", "ov-onnx")
+DEFAULT_RUNS = ("default", "default+arena2", "memory-first", "ov-onnx")
 
 
 def _status_mb(field: str) -> float:
@@ -106,56 +98,6 @@ def rss_by_mapping() -> dict[str, float]:
     return {k: round(v, 1) for k, v in sorted(cats.items(), key=lambda kv: -kv[1])}
 
 
-def release_file_pages(prefixes: tuple[str, ...]) -> float:
-    """``madvise(MADV_DONTNEED)`` over the read-only private mappings of files under ``prefixes``; MB released."""
-    libc = ctypes.CDLL(None)
-    libc.madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
-    freed = 0.0
-    for m in _mappings():
-        if m["path"].startswith(prefixes) and "w" not in m["perms"]:
-            if libc.madvise(m["start"], m["end"] - m["start"], MADV_DONTNEED) == 0:
-                freed += m["rss"]
-    return freed
-
-
-class IrEncoderSession:
-    """A graph on OpenVINO compiled from a batch-fixed IR file (the ``ov-ir*`` probes): ``run(env)``."""
-
-    def __init__(self, spec: Any, source: Path, threads: int | None, folder: Path, cache: bool, release: bool):
-        import openvino as ov
-
-        from dbvio_runtime.openvino_backend import _check_io, _concrete, _get_core, compile_properties, read_onnx
-
-        xml = folder / f"{spec.name}-{spec.sha256[:16]}.xml"
-        if not xml.is_file():  # the warm-up run writes it
-            model = read_onnx(source)
-            ins, _ = _check_io(spec, model, 1)
-            model.reshape({ins[s.name]: ov.PartialShape(_concrete(s.shape, 1)) for s in spec.inputs})
-            ov.save_model(model, str(xml), compress_to_fp16=False)
-            del model
-        core = _get_core()
-        if cache:
-            core.set_property({"CACHE_DIR": str(folder / "ov_cache")})
-        self.compiled = core.compile_model(str(xml), "CPU", compile_properties(threads))
-        self.released_mb = release_file_pages((str(folder),)) if release else 0.0
-        # read the element types once here, as OpenVinoSession's I/O check does: a probe that skipped it
-        # hung in pyopenvino (a static initialiser) when the two encoders' first calls came from two threads
-        for p in [*self.compiled.inputs, *self.compiled.outputs]:
-            p.get_element_type().to_dtype()
-        self.input_names = [t.name for t in spec.inputs]
-        self.output_names = [t.name for t in spec.outputs]
-        by_name = {n: p for p in self.compiled.outputs for n in p.get_names()}
-        self._ports = [by_name[n] for n in self.output_names]
-        self._lock = threading.Lock()
-        self._req = self.compiled.create_infer_request()
-        self.providers = ("OpenVINO CPU (IR probe)",)
-
-    def run(self, env: dict[str, Any]) -> dict[str, Any]:
-        with self._lock:
-            res = self._req.infer({n: env[n] for n in self.input_names}, share_inputs=True, share_outputs=False)
-            return {n: res[p] for n, p in zip(self.output_names, self._ports)}
-
-
 def child(model_dir: Path, mode: str, steps: int, threads: int, work: Path) -> dict[str, Any]:
     """One mode in this (fresh) process: RSS after every stage."""
     stages: list[tuple[str, float]] = []
@@ -197,24 +139,18 @@ def child(model_dir: Path, mode: str, steps: int, threads: int, work: Path) -> d
     cache_dir = opts.resolved_graph_cache()
     sessions: dict[str, Any] = {}
     chosen: dict[str, str] = {}
-    released = 0.0
     for g in m.graphs:
         hit = None
-        if mode.startswith(("ov-ir", "ov-onnx")) and cache_dir is not None:
+        if mode == "ov-onnx" and cache_dir is not None:
             cands = candidates(g, opts.backend, opts.int8_conv, has_dynamic_int8(m, g))
             if len(cands) > 1:
                 hit = ChoiceCache(cache_dir / "choices").lookup(g, choice_key(g, cands, plan[g.name]), cands)
-        if hit is not None and hit.backend == "openvino" and mode == "ov-onnx":
+        if hit is not None and hit.backend == "openvino":
             from dbvio_runtime.openvino_backend import OpenVinoSession
 
             spec = g.variant(hit.variant)
             sessions[g.name], chosen[g.name] = OpenVinoSession(spec, m.verified_path(spec), plan[g.name]), \
                 f"openvino-onnx/{hit.variant}"
-        elif hit is not None and hit.backend == "openvino":
-            spec = g.variant(hit.variant)
-            s = IrEncoderSession(spec, m.verified_path(spec), plan[g.name], work, "cache" in mode, "release" in mode)
-            released += s.released_mb
-            sessions[g.name], chosen[g.name] = s, f"openvino-ir/{hit.variant}"
         else:
             sessions[g.name], c = open_chosen(m, g, plan[g.name], opts)
             chosen[g.name] = f"{c.chosen.backend}/{c.chosen.variant}"
@@ -243,7 +179,7 @@ def child(model_dir: Path, mode: str, steps: int, threads: int, work: Path) -> d
     return {"mode": mode, "env": {k: os.environ[k] for k in ("MALLOC_ARENA_MAX",) if k in os.environ},
             "threads": threads, "steps": steps, "choices": chosen, "stages": stages,
             "peak_rss_mb": round(_status_mb("VmHWM"), 1), "steady_rss_mb": round(steady, 1),
-            "released_weight_pages_mb": round(released, 1), "rss_by_mapping_mb": by_mapping,
+            "rss_by_mapping_mb": by_mapping,
             "step_median_ms": round(float(np.median(step_s)) * 1e3, 2)}
 
 
@@ -379,8 +315,6 @@ def main(argv: list[str] | None = None) -> int:
         # warm-up: the choice cache (first load trials), the IR files and OpenVINO's model cache
         run_mode(args.model, "default", 2, args.threads, work)
         pinned = pin_choices(args.model, args.threads, args.pin) if args.pin else {}
-        if any(r.startswith("ov-ir") for r in args.runs):
-            run_mode(args.model, "ov-ir-cache-release", 2, args.threads, work)
         results = [run_mode(args.model, r, args.steps, args.threads, work) for r in args.runs]
         compare = run_mode(args.model, "compare", 5, args.compare_threads, work) if args.compare else None
     doc = {"model": str(args.model), "load_avg": [round(x, 2) for x in os.getloadavg()], "pinned": pinned,
