@@ -1,14 +1,16 @@
 """The classical peers on the demo's held-out sequences at 64x128 and 256x512 (issue 16), tuned on training
-sequences only; writes ``benchmarks/results/peers-demo-heldout.{json,md}``.
+sequences only; writes ``benchmarks/results/peers-demo-heldout.{json,md}`` (``--preset mav``:
+``peers-demo-mav-heldout``).
 
-Per resolution: two of the demo's training sequences (a car drive and a KITTI-replay window, the
-middle of the speed-randomised range) are rendered at that resolution; each peer's parameters are
+Per resolution: two of the demo's training sequences (car: a car drive and a KITTI-replay window; mav:
+a generated flight and a V1_02 replay window; the middle of the speed-randomised range) are rendered
+at that resolution; each peer's parameters are
 tuned on them (:func:`dbvio_train.peers.tune_peer`; ``gtsam_vio`` on top of the better-tuned RGB-D
 odometry); then every peer runs on the demo's four held-out sequences (the same motion, scene,
 IMU noise and bias as ``dbvio-demo``) rendered at that resolution, scored with the demo's metrics
-(KITTI t_rel / r_rel over 100-800 m, ATE unaligned and SE(3)-aligned).
+(t_rel / r_rel over the preset's lengths -- car 100-800 m, mav 20-110 m -- ATE unaligned and SE(3)-aligned).
 
-    python -m benchmarks.peers [--quick] [--out benchmarks/results]
+    python -m benchmarks.peers [--preset car|mav] [--quick] [--out benchmarks/results]
 """
 
 from __future__ import annotations
@@ -22,20 +24,27 @@ from typing import Any
 import numpy as np
 
 
-def _specs(quick: bool):
-    from dbvio_train.demo import FULL, dataset_specs
+#: per preset: the two kinds of training sequence the peers are tuned on, and the tuning lengths (m)
+_TUNING = {"car": (("car", "kitti_replay"), (50.0, 100.0, 150.0, 200.0)),
+           "mav": (("mav_flight", "euroc_replay"), (10.0, 20.0, 30.0))}
 
-    specs = dataset_specs(FULL)
+
+def _specs(quick: bool, preset: str = "car"):
+    from dbvio_train.demo import PLANS, dataset_specs
+
+    plan = PLANS[(preset, False)]
+    specs = dataset_specs(plan)
     train = [kw for split, kw in specs if split == "train"]
     test = [kw for split, kw in specs if split == "test"]
-    cars = [kw for kw in train if kw["preset"] == "car"]
-    replays = [kw for kw in train if kw["preset"] == "kitti_replay"]
-    tune_specs = [cars[len(cars) // 2], replays[len(replays) // 2]]
+    tune_specs = []
+    for kind in _TUNING[preset][0]:
+        of_kind = [kw for kw in train if kw["preset"] == kind]
+        tune_specs.append(of_kind[len(of_kind) // 2])
     if quick:
         tune_specs, test = tune_specs[:1], test[:1]
         tune_specs = [{**tune_specs[0], "seconds": 8.0}]
         test = [{**test[0], "seconds": 12.0}]
-    return FULL, tune_specs, test
+    return plan, tune_specs, test
 
 
 def _make(plan, kw: dict, split: str, h: int, w: int):
@@ -50,16 +59,17 @@ def _summary(s: dict[str, Any]) -> dict[str, Any]:
     return {k: s[k] for k in ("t_rel_pct", "r_rel_deg_per_km", "ate_rmse_m", "ate_se3_rmse_m", "num_segments", "failed")}
 
 
-def run(quick: bool, out: Path, resolutions: list[tuple[int, int]]) -> dict[str, Any]:
+def run(quick: bool, out: Path, resolutions: list[tuple[int, int]], preset: str = "car") -> dict[str, Any]:
     from dbvio_train.demo import _environment
     from dbvio_train.peers import PeerUnavailableError, TuningCase, peer_inputs_from_sequence, run_peer, tune_peer
     from dbvio_train.peers import score_trajectory
     from dbvio_train.train.checkpoint import git_commit
 
-    plan, tune_specs, test_specs = _specs(quick)
-    tune_lengths = (10.0, 20.0, 40.0) if quick else (50.0, 100.0, 150.0, 200.0)
+    plan, tune_specs, test_specs = _specs(quick, preset)
+    tune_lengths = (10.0, 20.0, 40.0) if quick else _TUNING[preset][1]
     lengths = (20.0, 40.0, 60.0) if quick else plan.lengths_m
     res: dict[str, Any] = {"commit": git_commit() or "", "environment": _environment(), "quick": quick,
+                           "preset": preset,
                            "tuning_sequences": [f"train_{k['preset']}_s{k['seed']}" for k in tune_specs],
                            "tuning_lengths_m": tune_lengths, "lengths_m": list(lengths), "resolutions": {}}
     t_all = time.perf_counter()
@@ -132,7 +142,7 @@ def _fmt(v, d):
 
 
 def markdown(res: dict[str, Any]) -> str:
-    lines = [f"# Classical peers on the demo's held-out sequences (commit `{res['commit']}`)", "",
+    lines = [f"# Classical peers on the {res.get('preset', 'car')} demo's held-out sequences (commit `{res['commit']}`)", "",
              f"Machine: {res['environment']['cpu']}, {res['environment']['cpu_count']} CPUs (shared with other jobs). "
              f"Tuned on {', '.join(res['tuning_sequences'])} only. t_rel (%) / r_rel (deg/km) over "
              f"{', '.join(f'{x:g}' for x in res['lengths_m'])} m; ATE (m) unaligned / SE(3)-aligned.", ""]
@@ -168,10 +178,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="one short tuning and one short held-out sequence")
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
     ap.add_argument("--resolutions", default="64x128,256x512")
+    ap.add_argument("--preset", choices=tuple(_TUNING), default="car")
     a = ap.parse_args(argv)
     resolutions = [tuple(int(v) for v in r.split("x")) for r in a.resolutions.split(",")]
-    res = run(a.quick, a.out, resolutions)
-    stem = "peers-demo-heldout" + ("-quick" if a.quick else "")
+    res = run(a.quick, a.out, resolutions, a.preset)
+    stem = ("peers-demo-heldout" if a.preset == "car" else f"peers-demo-{a.preset}-heldout") + ("-quick" if a.quick else "")
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / f"{stem}.json").write_text(json.dumps(res, indent=1, default=str))
     (a.out / f"{stem}.md").write_text(markdown(res))
