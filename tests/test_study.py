@@ -43,6 +43,9 @@ def test_study_json_schema_and_tables(study):
             assert s["mean"] == pytest.approx(np.mean(s["runs"])) and s["std"] == pytest.approx(np.std(s["runs"], ddof=1))
         assert row["steps"] == 4 and row["steps_per_stage"] == {"frontend": 2, "row": 2} and row["wall_s"] > 0
         assert row["t_rel_pct"]["runs"][0] != row["t_rel_pct"]["runs"][1]  # the seeds differ
+        assert {k: st["epochs"] * st["steps_per_epoch"] for k, st in row["stages"].items()} == row["steps_per_stage"]
+    # the report's stages are the ones that ran (epochs fitted to the data), not the config's plan
+    assert doc["stages_as"] == "ran" and doc["stages"] == doc["rows"]["dgf"]["stages"]
     pnp = json.loads((out / "rows" / "rgbd_pnp" / "run.json").read_text())  # tuned on training data only
     assert pnp["tuning"]["cases"] and all(c.startswith("train_") for c in pnp["tuning"]["cases"])
     assert pnp["tuning"]["trials"] > 1 and pnp["params"]["detector"] in ("gftt", "orb")

@@ -116,6 +116,13 @@ class StudyPreset:
                 dataclasses.replace(spread(s2, budget.row_steps, max_steps_per_epoch), use_age=True))
 
 
+def stage_dict(stage) -> dict[str, Any]:
+    """A stage's schedule as ``study.json`` and each run record it."""
+    return {"name": stage.name, "epochs": stage.epochs, "steps_per_epoch": stage.steps_per_epoch,
+            "lr_schedule": [list(x) for x in stage.lr_schedule], "lambda1": stage.lambda1, "lambda2": stage.lambda2,
+            "alpha": stage.alpha}
+
+
 def spread(stage, steps: int, max_steps_per_epoch: int | None = None):
     """``stage`` running ``steps`` optimiser steps: as many per epoch as fit its epochs (>= 1 each).
 

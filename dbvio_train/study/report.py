@@ -18,6 +18,7 @@ import numpy as np
 from dbvio_runtime.ort_cache import write_json_atomic
 from dbvio_train.eval.tables import mean_or_none
 
+from .presets import stage_dict
 from .rows import METRICS, Row
 
 LABELS = {"t_rel_pct": "t_rel (%)", "r_rel_deg_per_km": "r_rel (°/km)", "ate_rmse_m": "ATE (m)",
@@ -50,6 +51,7 @@ def row_entry(row: Row, runs: list[dict]) -> dict[str, Any]:
     steps = runs[0].get("steps") or {}
     entry["steps"] = int(sum(steps.values())) if steps else 0
     entry["steps_per_stage"] = steps
+    entry["stages"] = runs[0].get("stages")  # as it ran (None: recorded before runs kept their stages)
     entry["wall_s"] = float(np.mean([r["wall_s"] for r in runs]))
     entry["frontend_wall_s"] = float(np.mean([r.get("frontend_wall_s", 0.0) for r in runs]))
     entry["seeds"] = [r.get("seed") for r in runs]
@@ -206,7 +208,8 @@ def write_report(runner, chosen: list[Row], runs: dict[str, list[dict]], seeds: 
         "preset": preset.name, "commit": runner.commit, "seeds": seeds, "budget": runner.budget.to_dict(),
         "held_out_sequences": list(gt),
         "lengths_m": list(runner.data.plan.lengths_m), "config": preset.config_name,
-        "stages": {"frontend": _stage_dict(runner.stage1), "row": _stage_dict(runner.row_stage)},
+        "stages": ran_stages(rows) or {"frontend": stage_dict(runner.stage1), "row": stage_dict(runner.row_stage)},
+        "stages_as": "ran" if ran_stages(rows) else "planned (the config's epochs: these runs did not record theirs)",
         "wall_s_this_invocation": wall_s, "data_build_s": runner.data.build_s,
         "environment": environment(), "command": "dbvio-study " + " ".join(argv), "rows": rows,
     }
@@ -219,10 +222,14 @@ def write_report(runner, chosen: list[Row], runs: dict[str, list[dict]], seeds: 
     return doc
 
 
-def _stage_dict(stage) -> dict[str, Any]:
-    return {"name": stage.name, "epochs": stage.epochs, "steps_per_epoch": stage.steps_per_epoch,
-            "lr_schedule": [list(x) for x in stage.lr_schedule], "lambda1": stage.lambda1, "lambda2": stage.lambda2,
-            "alpha": stage.alpha}
+def ran_stages(rows: dict[str, dict[str, Any]]) -> dict[str, Any] | None:
+    """The front-end and row stages as the learned rows ran them (epochs fitted to the data), from
+    the first row whose runs recorded them; None when none did."""
+    for entry in rows.values():
+        st = entry.get("stages")
+        if st and "row" in st:
+            return st
+    return None
 
 
 def markdown(doc: dict[str, Any], paper_table: tuple[str, ...]) -> str:

@@ -29,7 +29,7 @@ import numpy as np
 from dbvio_runtime.ort_cache import write_json_atomic
 from dbvio_train.errors import DbvioTrainError
 
-from .presets import Budget, StudyPreset, spread
+from .presets import Budget, StudyPreset, spread, stage_dict
 from .rows import METRICS, MONO_DEPTH, Row
 
 FRONTEND_SCAFFOLD = {"use_db": True, "use_age": True, "age_rotation_prior": False, "predict_uncertainty": False}
@@ -202,9 +202,10 @@ class StudyRunner:
         if self.progress:
             print(f"[dbvio-study] {msg}", flush=True)
 
-    def fitted_stages(self, train_seqs: list) -> tuple[Any, Any]:
-        """``(stage 1, row stage)`` with the budget's steps, as many epochs as the data needs to hold them."""
-        return self.preset.stages(self.budget, batches_per_pass(self.base, train_seqs))
+    def fitted_stages(self, train_seqs: list, per_pass: int | None = None) -> tuple[Any, Any]:
+        """``(stage 1, row stage)`` with the budget's steps, as many epochs as the data needs to hold them
+        (``per_pass``: :func:`batches_per_pass` of ``train_seqs``, when the caller has it already)."""
+        return self.preset.stages(self.budget, per_pass or batches_per_pass(self.base, train_seqs))
 
     # ------------------------------------------------------------------ learned rows
     def frontend(self, fe: str, depth: str, dgf: bool, seed: int) -> tuple[Path, dict]:
@@ -237,7 +238,8 @@ class StudyRunner:
         dgf = row.switches[1]
         fe_path, fe_info = self.frontend(row.frontend, row.depth, dgf, seed)
         overrides = row.model_overrides()
-        stage = dataclasses.replace(self.fitted_stages(train_seqs)[1], decoder="dual" if overrides["use_db"] else "single",
+        stage1, row_stage = self.fitted_stages(train_seqs)
+        stage = dataclasses.replace(row_stage, decoder="dual" if overrides["use_db"] else "single",
                                     age_init=row.age_init, use_age=row.attitude_input)
         cfg = _train_config(self.base, overrides, (stage,), seed, init_frontend=fe_path)
         self._log(f"row {row.key} seed {seed}: {self.budget.row_steps} decoder steps in {stage.epochs} epochs on "
@@ -248,7 +250,8 @@ class StudyRunner:
         done = steps_done(res)
         check_steps(f"row {row.key} seed {seed}", done, stage.epochs * stage.steps_per_epoch)
         return self._finish(row, seed, res.model.eval(), test_seqs, train_s,
-                            {"frontend": fe_info["steps"], "row": done}, fe_info["wall_s"])
+                            {"frontend": fe_info["steps"], "row": done}, fe_info["wall_s"],
+                            {"frontend": stage_dict(stage1), "row": stage_dict(stage)})
 
     def _vsvio_run(self, row: Row, seed: int) -> dict:
         from dbvio_train.model import ModelConfig
@@ -257,10 +260,9 @@ class StudyRunner:
         base = self.base.model_config()
         model = {"preset": self.base.model.get("preset", "small"), **ModelConfig.vsvio(base).to_dict()}
         # as many steps as a row's front-end and decoder stages together ran (to within one per epoch)
-        fitted = self.fitted_stages(train_seqs)
-        steps = sum(st.epochs * st.steps_per_epoch for st in fitted)
-        stage = dataclasses.replace(spread(self.base.stages[0], steps,
-                                           batches_per_pass(self.base, train_seqs)), name="vsvio", decoder="single")
+        per_pass = batches_per_pass(self.base, train_seqs)
+        steps = sum(st.epochs * st.steps_per_epoch for st in self.fitted_stages(train_seqs, per_pass))
+        stage = dataclasses.replace(spread(self.base.stages[0], steps, per_pass), name="vsvio", decoder="single")
         cfg = _train_config(self.base, model, (stage,), seed)
         self._log(f"row vsvio seed {seed}: {steps} steps end to end")
         t = time.perf_counter()
@@ -268,15 +270,17 @@ class StudyRunner:
         train_s = time.perf_counter() - t
         done = steps_done(res)
         check_steps(f"row vsvio seed {seed}", done, stage.epochs * stage.steps_per_epoch)
-        return self._finish(row, seed, res.model.eval(), test_seqs, train_s, {"frontend": 0, "row": done}, 0.0)
+        return self._finish(row, seed, res.model.eval(), test_seqs, train_s, {"frontend": 0, "row": done}, 0.0,
+                            {"end_to_end": stage_dict(stage)})
 
     def _finish(self, row: Row, seed: int, model, test_seqs: list, train_s: float, steps: dict,
-                frontend_s: float) -> dict:
+                frontend_s: float, stages: dict[str, dict]) -> dict:
         t = time.perf_counter()
         metrics, trajs = evaluate_model(model, test_seqs, self.data.plan.lengths_m)
         if seed == 0:
             self._save_trajectories(row.key, trajs)
-        run = {"row": row.key, "seed": seed, "steps": steps, "wall_s": train_s + time.perf_counter() - t,
+        run = {"row": row.key, "seed": seed, "steps": steps, "stages": stages,
+               "wall_s": train_s + time.perf_counter() - t,
                "frontend_wall_s": frontend_s, "sequences": metrics, "model_config": model.cfg.to_dict(),
                "commit": self.commit}
         _write_json(self.run_path(row.key, seed), run)
