@@ -207,3 +207,26 @@ def write_euroc(stream: Stream, seq_dir, with_depth: bool = True) -> None:
             np.save(mav / "depth0" / "data" / f"{ns}.npy", d)
             drows.append(f"{ns},{ns}.npy")
         (mav / "depth0" / "data.csv").write_text("#timestamp [ns],filename\n" + "\n".join(drows) + "\n")
+
+
+def assert_same_state(a, b, where: str = "state") -> None:
+    """Two odometer states (or any dataclasses of arrays, dicts and tuples) are equal, field by field,
+    arrays by value: a refused step must leave every field as it was."""
+    import dataclasses
+
+    if dataclasses.is_dataclass(a):
+        assert type(a) is type(b), where
+        for f in dataclasses.fields(a):
+            assert_same_state(getattr(a, f.name), getattr(b, f.name), f"{where}.{f.name}")
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys(), where
+        for k in a:
+            assert_same_state(a[k], b[k], f"{where}[{k}]")
+    elif isinstance(a, tuple) and a and isinstance(a[0], np.ndarray):
+        assert len(a) == len(b), where
+        for u, v in zip(a, b):
+            np.testing.assert_array_equal(u, v, err_msg=where)
+    elif isinstance(a, np.ndarray) or a is None:
+        np.testing.assert_array_equal(a, b, err_msg=where)
+    else:
+        assert a == b, where

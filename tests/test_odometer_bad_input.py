@@ -21,7 +21,7 @@ from dbvio_runtime.errors import (  # noqa: E402
     TimestampError,
 )
 from dbvio_runtime.odometer import OdometerOptions  # noqa: E402
-from runtime_streams import make_stream, run_odometer  # noqa: E402
+from runtime_streams import assert_same_state, make_stream  # noqa: E402
 
 R0 = np.eye(3)
 N_WARM = 6
@@ -42,23 +42,6 @@ def warm(full, stream):
     for i in range(N_WARM):
         odo.step(stream.frames[i], stream.blocks[i], float(stream.frame_times_s[i]), stream.depths[i])
     return odo
-
-
-def assert_same_state(a, b) -> None:
-    for f in dataclasses.fields(a):
-        x, y = getattr(a, f.name), getattr(b, f.name)
-        if isinstance(x, dict):
-            assert x.keys() == y.keys()
-            for k in x:
-                np.testing.assert_array_equal(x[k], y[k])
-        elif isinstance(x, tuple) and x and isinstance(x[0], np.ndarray):
-            assert len(x) == len(y)
-            for u, v in zip(x, y):
-                np.testing.assert_array_equal(u, v)
-        elif isinstance(x, np.ndarray) or x is None:
-            np.testing.assert_array_equal(x, y)
-        else:
-            assert x == y, f.name
 
 
 def good_args(stream, i):

@@ -11,7 +11,6 @@ every valid step must return **bit-identical** results to the twin's, which neve
 from __future__ import annotations
 
 import copy
-import dataclasses
 import threading
 
 import numpy as np
@@ -24,7 +23,7 @@ from hypothesis import strategies as st  # noqa: E402
 from dbvio_runtime import Odometer  # noqa: E402
 from dbvio_runtime.errors import DbvioRuntimeError  # noqa: E402
 from dbvio_runtime.odometer import OdometerOptions  # noqa: E402
-from runtime_streams import make_stream  # noqa: E402
+from runtime_streams import assert_same_state, make_stream  # noqa: E402
 
 R0 = np.eye(3)
 N_FRAMES = 14
@@ -59,23 +58,6 @@ def twin(base, stream):
     odo.reset()
     results = [odo.step(**valid_args(stream, i)) for i in range(N_FRAMES)]
     return results, odo.state()
-
-
-def assert_same_state(a, b) -> None:
-    for f in dataclasses.fields(a):
-        x, y = getattr(a, f.name), getattr(b, f.name)
-        if isinstance(x, dict):
-            assert x.keys() == y.keys(), f.name
-            for k in x:
-                np.testing.assert_array_equal(x[k], y[k], err_msg=f"{f.name}[{k}]")
-        elif isinstance(x, tuple) and x and isinstance(x[0], np.ndarray):
-            assert len(x) == len(y), f.name
-            for u, v in zip(x, y):
-                np.testing.assert_array_equal(u, v, err_msg=f.name)
-        elif isinstance(x, np.ndarray) or x is None:
-            np.testing.assert_array_equal(x, y, err_msg=f.name)
-        else:
-            assert x == y, f.name
 
 
 def assert_same_result(a, b) -> None:

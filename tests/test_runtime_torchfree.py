@@ -141,14 +141,15 @@ def test_cli_gravity_window_matches_the_training_side():
 
 
 def test_importing_the_runtime_is_light():
-    code = ("import sys, time; t = time.perf_counter(); import dbvio_runtime, dbvio_runtime.odometer, "
-            "dbvio_runtime.manifest, dbvio_runtime.depth, dbvio_runtime.cli; dt = time.perf_counter() - t; "
-            "heavy = sorted({'torch', 'onnx', 'onnxruntime', 'cv2', 'dbvio_train'} & set(sys.modules)); "
-            "print(dt, heavy)")
+    """Importing the runtime loads NumPy and nothing else outside the standard library: onnxruntime,
+    OpenCV and the rest load when a model or a depth source needs them.  (An import *time* bound
+    here measured the machine's load, not the import: it failed beside a training run.)"""
+    code = ("import sys; before = set(sys.modules); import dbvio_runtime, dbvio_runtime.odometer, "
+            "dbvio_runtime.manifest, dbvio_runtime.depth, dbvio_runtime.cli; "
+            "top = {m.split('.')[0] for m in set(sys.modules) - before}; "
+            "print(sorted(t for t in top if t not in sys.stdlib_module_names and not t.startswith('_')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True).stdout
-    dt, heavy = out.split(" ", 1)
-    assert heavy.strip() == "[]"
-    assert float(dt) < 0.5
+    assert out.strip() == "['dbvio_runtime', 'numpy']"
 
 
 def test_public_names_are_the_real_classes_and_type_checkers_see_them():
