@@ -45,7 +45,7 @@ from .schedule import CONV_GRAPHS, GraphRunner, graph_levels, resolve_threads
 from .selection import load_sessions
 from .stream_state import FrozenDict, OdometerState, checked_state, frozen_array, initial_state, sealed
 from .uncertainty import propagate_pose_covariance, step_covariance
-from .zero_velocity import is_still
+from .zero_velocity import StillRun, detect_still
 
 #: frame intervals remembered for the FRAME_DROPPED check (their median is the nominal one)
 _RECENT_INTERVALS = 15
@@ -200,7 +200,8 @@ class Odometer:
         R0 = sealed(inp.R_world_cam0, np.float64)
         new = s.replace(initialised=True, index=0, last_time_s=inp.t_s, frame_shape=inp.frame.shape,
                         prev_rgb=sealed(rgb.rgb, np.float32), prev_depth=_opt_frozen(dep.depth),
-                        attitude=R0, imu_tail=self._buffer.start(inp.imu, inp.t_s), recent_intervals=())
+                        attitude=R0, imu_tail=self._buffer.start(inp.imu, inp.t_s), recent_intervals=(),
+                        still_run=StillRun())
         uncertain = bool(self.manifest.logvar_outputs)
         return new, StepResult(
             index=0, t_s=inp.t_s, T_prev_cur=read_only(np.eye(4)), T_world_cam=s.pose, R_world_cam=R0,
@@ -228,7 +229,7 @@ class Odometer:
             env.update(made[g].feeds)
         out = read_outputs(self._runner.run(env, prepare, made), m)
         rgb, age, dep = made["rgb_encoder"], made["inertial_age"], made.get("depth_encoder")
-        still = is_still(win.rows, s.prev_rgb, rgb.rgb, opts)
+        still, still_run = detect_still(win.rows, s.prev_rgb, rgb.rgb, s.still_run, opts)
         pose_vec = np.zeros(6) if still else out.pose_vec  # standing still: the motion is zero, not the network's
         T_prev_cur = se3_exp_rt(pose_vec)
         T_world_cam = sealed(s.pose @ T_prev_cur, np.float64)
@@ -250,7 +251,7 @@ class Odometer:
             hidden=FrozenDict({k: frozen_array(v, np.float32) for k, v in out.hidden.items()}),  # copies
             attitude=R_end, imu_tail=win.tail, pose=T_world_cam,
             pose_covariance=s.pose_covariance if P is None else sealed(P, np.float64),
-            recent_intervals=(s.recent_intervals + (interval,))[-_RECENT_INTERVALS:])
+            recent_intervals=(s.recent_intervals + (interval,))[-_RECENT_INTERVALS:], still_run=still_run)
         return new, StepResult(
             index=new.index, t_s=inp.t_s, T_prev_cur=read_only(T_prev_cur), T_world_cam=T_world_cam,
             R_world_cam=R_end, rotvec=read_only(pose_vec[:3]), trans=read_only(pose_vec[3:6]),

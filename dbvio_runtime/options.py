@@ -113,6 +113,11 @@ class OdometerOptions:
     #: ... and the 90th percentile of tracked corners' displacement is below this (px at the
     #: network's input size)
     zupt_max_disparity_px: float = 0.2
+    #: ... or, once the IMU has agreed with rest for this many frame intervals, the same percentile
+    #: tracked from the frame where that began is below ``zupt_max_anchor_disparity_px`` (a noisy
+    #: sensor's jitter does not grow with the baseline, motion does; 0 turns the long test off)
+    zupt_anchor_min_frames: int = 6
+    zupt_max_anchor_disparity_px: float = 0.5
 
     def resolved_graph_cache(self) -> Path | None:
         if self.graph_cache is None:
@@ -148,7 +153,12 @@ class OdometerOptions:
             raise InputError(f"OdometerOptions.edge_tolerance_s must be >= 0, got {tol!r}")
         if not isinstance(self.zero_velocity, bool):
             raise InputError(f"OdometerOptions.zero_velocity must be a bool, got {self.zero_velocity!r}")
-        for name in ("zupt_max_gyro_rad_s", "zupt_max_acc_deviation_m_s2", "zupt_max_disparity_px"):
+        v = self.zupt_anchor_min_frames
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0 or v == 1:
+            raise InputError(f"OdometerOptions.zupt_anchor_min_frames must be 0 (off) or an int >= 2 "
+                             f"(1 would be the one-frame test with a looser threshold), got {v!r}")
+        for name in ("zupt_max_gyro_rad_s", "zupt_max_acc_deviation_m_s2", "zupt_max_disparity_px",
+                     "zupt_max_anchor_disparity_px"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v < float("inf")):
                 raise InputError(f"OdometerOptions.{name} must be a positive finite number, got {v!r}")

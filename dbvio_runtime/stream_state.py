@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 
 from .errors import StateError
 from .manifest import Manifest
+from .zero_velocity import StillRun
 
 __all__ = ["FrozenDict", "OdometerState", "checked_state", "frozen_array", "initial_state", "sealed"]
 
@@ -77,6 +78,7 @@ class OdometerState:
     pose: NDArray[np.float64]  #: 4x4 T_world_cam of the last frame
     pose_covariance: NDArray[np.float64] | None = None  #: 6x6, propagated since the stream started
     recent_intervals: tuple[float, ...] = field(default=())  #: the last frame intervals (FRAME_DROPPED)
+    still_run: StillRun = field(default=StillRun())  #: the zero-velocity image test's long baseline
 
     def replace(self, **changes: Any) -> OdometerState:
         return dataclasses.replace(self, **changes)
@@ -112,6 +114,10 @@ def checked_state(s: object, manifest: Manifest, model_id: str) -> OdometerState
             or np.shape(s.pose) != (4, 4) or np.ndim(s.imu_tail) != 2 \
             or (s.pose_covariance is not None and np.shape(s.pose_covariance) != (6, 6)):
         raise StateError("state snapshot is malformed")
+    run = s.still_run
+    if not isinstance(run, StillRun) or isinstance(run.frames, bool) or not isinstance(run.frames, int) \
+            or run.frames < 0 or (run.anchor_rgb is not None and np.shape(run.anchor_rgb) != (3, h, w)):
+        raise StateError("state snapshot's zero-velocity run is malformed")
     opt = lambda a, dt: None if a is None else frozen_array(a, dt)  # noqa: E731
     return s.replace(
         prev_rgb=opt(s.prev_rgb, np.float32), prev_depth=opt(s.prev_depth, np.float32),
@@ -121,4 +127,5 @@ def checked_state(s: object, manifest: Manifest, model_id: str) -> OdometerState
         pose_covariance=frozen_array(np.zeros((6, 6)) if s.pose_covariance is None else s.pose_covariance,
                                      np.float64),
         recent_intervals=tuple(float(v) for v in s.recent_intervals),
+        still_run=StillRun(opt(run.anchor_rgb, np.float32), run.frames),
     )

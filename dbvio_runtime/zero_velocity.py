@@ -22,7 +22,19 @@ frames are noisy.  So a step is still when all three hold:
 * image: the 90th percentile of the displacement of up to 64 corners tracked from the previous
   frame to this one (pyramidal Lucas-Kanade at the network's input size) is below
   ``zupt_max_disparity_px``.  A high percentile, not the median: while driving, the median corner
-  can sit on the distant horizon and barely move, the near ones do not.
+  can sit on the distant horizon and barely move, the near ones do not.  Or, for a noisy sensor, the
+  same over a longer baseline (:class:`StillRun`): once the IMU has agreed with rest for
+  ``zupt_anchor_min_frames`` frames, the corners are tracked from the frame where that agreement
+  began, against the looser ``zupt_max_anchor_disparity_px``.  Sensor noise makes corners jitter
+  by the same amount over any baseline (0.34 px median between two frames of the wide world's
+  standing car, above the one-frame test's 0.2 px), while motion adds up with the baseline: over 8
+  frames a car at 0.3-3 m/s moved its corners by >= 0.5 px in the same set.  The anchor restarts at
+  the previous frame whenever the long test fails, so a platform cruising at constant velocity (the
+  IMU's rest) never accumulates a stale baseline, and a stop is caught within a few frames.  The
+  long test's 6 frames and 0.5 px were chosen with ``benchmarks/zupt_tuning.py`` (a grid of 3-6
+  frames and 0.3-0.6 px): on the wide world's held-out stop it catches 69 % of the still intervals
+  against 31 % for the one-frame test, without zeroing more true motion there or on the MAV demo's
+  sequences, and 0.06 m more over the car demos' 8 400 intervals.
 
 The image test (the only one that costs time, ~0.3 ms at 64 x 128) runs only when the IMU test
 passes.  The defaults were first set on the synthetic world's car, MAV and hand-held motion, rendered
@@ -43,6 +55,7 @@ recurrent state follows the stream.  Turn it off with ``OdometerOptions(zero_vel
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -53,19 +66,28 @@ from .imu import GRAVITY_M_S2
 if TYPE_CHECKING:
     from .options import OdometerOptions
 
-__all__ = ["corner_disparity_px", "imu_still", "is_still"]
+__all__ = ["StillRun", "corner_disparity_px", "detect_still", "imu_still", "imu_statistics", "is_still"]
 
 #: corners tracked for the image test, and the fewest that must track for it to say "still"
 _MAX_CORNERS = 64
 _MIN_TRACKED = 8
 
 
+def imu_statistics(rows: NDArray[np.float64]) -> tuple[float, float]:
+    """The IMU test's two statistics of the rows ``(n, 7)`` ``[t, gyro xyz, acc xyz]`` of a frame interval:
+    the norm of the mean angular rate (rad/s: the rotation over the interval / dt) and the mean specific
+    force's deviation from gravity (m/s^2).  Both are inf with fewer than 2 rows (one sample says nothing
+    about the interval)."""
+    if rows.shape[0] < 2:
+        return float("inf"), float("inf")
+    gyro = float(np.linalg.norm(rows[:, 1:4].mean(axis=0)))
+    acc_dev = abs(float(np.linalg.norm(rows[:, 4:7].mean(axis=0))) - GRAVITY_M_S2)
+    return gyro, acc_dev
+
+
 def imu_still(rows: NDArray[np.float64], opts: OdometerOptions) -> bool:
     """The IMU rows ``(n, 7)`` ``[t, gyro xyz, acc xyz]`` of a frame interval agree with rest."""
-    if rows.shape[0] < 2:
-        return False
-    gyro = float(np.linalg.norm(rows[:, 1:4].mean(axis=0)))  # rotation over the interval / dt
-    acc_dev = abs(float(np.linalg.norm(rows[:, 4:7].mean(axis=0))) - GRAVITY_M_S2)
+    gyro, acc_dev = imu_statistics(rows)
     return gyro < opts.zupt_max_gyro_rad_s and acc_dev < opts.zupt_max_acc_deviation_m_s2
 
 
@@ -97,8 +119,39 @@ def corner_disparity_px(prev_rgb: NDArray[np.float32], rgb: NDArray[np.float32],
 
 def is_still(rows: NDArray[np.float64], prev_rgb: NDArray[np.float32] | None, rgb: NDArray[np.float32],
              opts: OdometerOptions) -> bool:
-    """Whether the frame interval is a zero-velocity one (the module docstring's three tests)."""
+    """Whether the frame interval is a zero-velocity one by the one-frame tests (no long baseline)."""
     if not opts.zero_velocity or prev_rgb is None or not imu_still(rows, opts):
         return False
     d = corner_disparity_px(prev_rgb, rgb)
     return d is not None and d < opts.zupt_max_disparity_px
+
+
+@dataclass(frozen=True)
+class StillRun:
+    """The image test's long baseline, carried by the stream: the frame it starts at and its length.
+
+    ``anchor_rgb`` is a pre-processed frame ``(3, h, w)`` (read-only, as the stream state's arrays)
+    or None outside a run of frame intervals the IMU agrees with rest; ``frames`` counts the frame
+    intervals from it to the last accepted frame.
+    """
+
+    anchor_rgb: NDArray[np.float32] | None = None
+    frames: int = 0
+
+
+def detect_still(rows: NDArray[np.float64], prev_rgb: NDArray[np.float32] | None, rgb: NDArray[np.float32],
+                 run: StillRun, opts: OdometerOptions) -> tuple[bool, StillRun]:
+    """Whether the frame interval is a zero-velocity one (the module docstring's tests), and the run
+    the next interval continues.  Pure: ``run`` is not changed, so a refused step leaves it as it was."""
+    if not opts.zero_velocity or prev_rgb is None or not imu_still(rows, opts):
+        return False, StillRun()
+    run = StillRun(prev_rgb if run.anchor_rgb is None else run.anchor_rgb, run.frames + 1)
+    d = corner_disparity_px(prev_rgb, rgb)
+    if d is not None and d < opts.zupt_max_disparity_px:
+        return True, run
+    if not opts.zupt_anchor_min_frames or run.frames < opts.zupt_anchor_min_frames:
+        return False, run
+    d = corner_disparity_px(run.anchor_rgb, rgb)
+    if d is not None and d < opts.zupt_max_anchor_disparity_px:
+        return True, run
+    return False, StillRun(prev_rgb, 1)  # moved over the long baseline: it restarts

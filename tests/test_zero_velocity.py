@@ -11,7 +11,7 @@ import pytest
 
 from dbvio_runtime import InputError, OdometerOptions, StepStatus
 from dbvio_runtime.imu import GRAVITY_M_S2
-from dbvio_runtime.zero_velocity import corner_disparity_px, imu_still, is_still
+from dbvio_runtime.zero_velocity import StillRun, corner_disparity_px, detect_still, imu_statistics, imu_still, is_still
 
 OPTS = OdometerOptions()
 
@@ -87,18 +87,86 @@ def test_still_needs_imu_and_image_to_agree():
     assert is_still(rest, frame, moved, OdometerOptions(zupt_max_disparity_px=5.0))
 
 
+def _shifted(img: np.ndarray, dx_px: float) -> np.ndarray:
+    """The (3, h, w + 16) texture seen ``dx_px`` further right (sub-pixel), cropped to (3, h, 128)."""
+    import cv2
+
+    M = np.float32([[1, 0, dx_px], [0, 1, 0]])
+    return np.stack([cv2.warpAffine(c, M, (c.shape[1], c.shape[0]), flags=cv2.INTER_CUBIC,
+                                    borderMode=cv2.BORDER_REFLECT)[:, 8:136] for c in img])
+
+
+def _detect_run(frames: list[np.ndarray], opts: OdometerOptions = OPTS) -> tuple[list[bool], list[StillRun]]:
+    flags, runs, run = [], [], StillRun()
+    for prev, cur in zip(frames, frames[1:]):
+        still, run = detect_still(_imu(noise=0.005), prev, cur, run, opts)
+        flags.append(still)
+        runs.append(run)
+    return flags, runs
+
+
+N_ANCHOR = OPTS.zupt_anchor_min_frames  # the long test's first interval
+
+
+def test_the_long_baseline_catches_a_jittering_sensor_at_rest():
+    """A sensor whose corners jitter 0.3 px between frames (noise, not motion) fails the one-frame
+    test (0.2 px) every time; from the long test's first interval on, the jitter measured against the
+    run's first frame stays <= 0.3 px, below its 0.5 px, and the interval is still."""
+    assert OPTS.zupt_max_disparity_px < 0.3 < OPTS.zupt_max_anchor_disparity_px
+    img = _texture()
+    frames = [_shifted(img, 0.15 * (-1) ** i) for i in range(N_ANCHOR + 5)]
+    assert corner_disparity_px(frames[0], frames[1]) > OPTS.zupt_max_disparity_px
+    assert not any(is_still(_imu(noise=0.005), a, b, OPTS) for a, b in zip(frames, frames[1:]))
+    flags, runs = _detect_run(frames)
+    assert flags == [False] * (N_ANCHOR - 1) + [True] * 5
+    assert [r.frames for r in runs] == list(range(1, N_ANCHOR + 5)) and all(r.anchor_rgb is frames[0] for r in runs)
+    # off: the one-frame test alone
+    assert not any(_detect_run(frames, OdometerOptions(zupt_anchor_min_frames=0))[0])
+
+
+def test_the_long_baseline_does_not_zero_slow_constant_motion():
+    """0.3 px per frame (a car creeping at ~0.5 m/s in the wide world's scenes) fails the one-frame
+    test, and over the long test's frames it has moved >= 1.2 px: never still; the anchor restarts
+    at every failure."""
+    img = _texture()
+    frames = [_shifted(img, 0.3 * i) for i in range(3 * (N_ANCHOR - 1) + 1)]
+    flags, runs = _detect_run(frames)
+    assert not any(flags)
+    assert [r.frames for r in runs] == list(range(1, N_ANCHOR)) * 3
+    # restarted at the previous frame of the failed interval
+    assert runs[N_ANCHOR - 1].anchor_rgb is frames[N_ANCHOR - 1]
+
+
+def test_a_moving_imu_ends_the_run():
+    img = _texture()
+    frame = img[:, :, :128]
+    still, run = detect_still(_imu(noise=0.005), frame, frame.copy(), StillRun(frame, 7), OPTS)
+    assert still and run.frames == 8 and run.anchor_rgb is frame
+    still, run = detect_still(_imu(gyro=(0.0, 0.2, 0.0)), frame, frame.copy(), StillRun(frame, 7), OPTS)
+    assert not still and run == StillRun()
+
+
+def test_imu_statistics_are_the_imu_tests():
+    gyro, acc = imu_statistics(_imu(gyro=(0.0, 0.0, 0.02), acc=(0.0, 0.3, GRAVITY_M_S2)))
+    assert gyro == pytest.approx(0.02) and acc == pytest.approx(np.hypot(0.3, GRAVITY_M_S2) - GRAVITY_M_S2)
+    assert imu_statistics(_imu(n=1)) == (float("inf"), float("inf"))
+
+
 @pytest.mark.parametrize("field,value", [("zero_velocity", 1), ("zupt_max_gyro_rad_s", 0.0),
                                          ("zupt_max_acc_deviation_m_s2", -1.0),
-                                         ("zupt_max_disparity_px", float("inf")), ("zupt_max_disparity_px", True)])
+                                         ("zupt_max_disparity_px", float("inf")), ("zupt_max_disparity_px", True),
+                                         ("zupt_anchor_min_frames", 1), ("zupt_anchor_min_frames", -2),
+                                         ("zupt_anchor_min_frames", 4.0), ("zupt_max_anchor_disparity_px", 0.0)])
 def test_options_are_validated(field, value):
     with pytest.raises(InputError, match=field):
         OdometerOptions(**{field: value})
 
 
 # ---------------------------------------------------------------- the odometer
-def _static_stream(n: int, hw=(40, 72), moving_px: float = 0.0, seed: int = 0):
+def _static_stream(n: int, hw=(40, 72), moving_px: float = 0.0, seed: int = 0, jitter_px: float = 0.0):
     """A camera at rest (or gliding at constant velocity, ``moving_px`` per frame) over a textured
-    scene, with an IMU at rest (the two are indistinguishable to it), 20 Hz frames, 200 Hz IMU."""
+    scene, with an IMU at rest (the two are indistinguishable to it), 20 Hz frames, 200 Hz IMU.
+    ``jitter_px``: every other frame is shifted by that much (sub-pixel), a noisy sensor's corners."""
     import cv2
 
     rng = np.random.default_rng(seed)
@@ -107,6 +175,10 @@ def _static_stream(n: int, hw=(40, 72), moving_px: float = 0.0, seed: int = 0):
     tex = cv2.resize(base, (W + 8 * n + 8, H + 8), interpolation=cv2.INTER_CUBIC)
     tex = np.clip((tex - tex.min()) / np.ptp(tex) * 255, 0, 255).astype(np.uint8)
     frames = [tex[4:4 + H, int(round(i * moving_px)):int(round(i * moving_px)) + W].copy() for i in range(n)]
+    if jitter_px:
+        M = np.float32([[1, 0, jitter_px], [0, 1, 0]])
+        frames = [cv2.warpAffine(f, M, (W, H), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT) if i % 2 else f
+                  for i, f in enumerate(frames)]
     depth = np.full((H, W), 5.0, np.float32)
     times = 100.0 + np.arange(n) / 20.0
     blocks, t_prev = [], times[0] - 0.05
@@ -150,3 +222,43 @@ def test_constant_velocity_is_not_mistaken_for_rest(full):
 
     res = _run(Odometer.from_dir(full[1], options=OdometerOptions(threads=1)), _static_stream(8, moving_px=2.0))
     assert not any(r.status & StepStatus.ZERO_VELOCITY for r in res)
+
+
+def test_odometer_holds_a_jittering_sensor_still_and_its_snapshot_carries_the_run(full):
+    """Frames at rest whose corners jitter more than the one-frame test allows: held from the
+    long test's first interval on; a snapshot taken mid-run resumes it exactly, and a snapshot
+    whose run does not fit the model is refused."""
+    pytest.importorskip("torch")
+    import dataclasses
+
+    from dbvio_runtime import Odometer, StateError
+    from dbvio_runtime.zero_velocity import StillRun
+
+    # the model's input is 32 x 64: 0.4 px at 40 x 72 is ~0.36 px there, above 0.2 and below 0.5
+    frames, depth, times, blocks = _static_stream(N_ANCHOR + 4, jitter_px=0.4)
+    odo = Odometer.from_dir(full[1], options=OdometerOptions(threads=1))
+    res = _run(odo, (frames, depth, times, blocks))
+    flags = [bool(r.status & StepStatus.ZERO_VELOCITY) for r in res[1:]]
+    assert flags[:N_ANCHOR - 1] == [False] * (N_ANCHOR - 1) and all(flags[N_ANCHOR - 1:]), flags
+    one_frame = _run(Odometer.from_dir(full[1], options=OdometerOptions(threads=1, zupt_anchor_min_frames=0)),
+                     (frames, depth, times, blocks))
+    assert not any(r.status & StepStatus.ZERO_VELOCITY for r in one_frame)
+    # a snapshot mid-run carries the anchor: the resumed stream flags exactly what the first did
+    odo.reset(R_world_cam0=np.eye(3))
+    cut = N_ANCHOR  # the snapshot's run has N_ANCHOR - 1 intervals: the next one is the long test's first
+    for i in range(cut):
+        odo.step(frames[i], blocks[i], timestamp=float(times[i]), depth=depth)
+    snap = odo.state()
+    assert snap.still_run.frames == cut - 1 and snap.still_run.anchor_rgb is not None
+    other = Odometer.from_dir(full[1], options=OdometerOptions(threads=1))
+    other.load_state(snap)
+    rest = [other.step(frames[i], blocks[i], timestamp=float(times[i]), depth=depth) for i in range(cut, len(frames))]
+    assert [bool(r.status & StepStatus.ZERO_VELOCITY) for r in rest] == flags[cut - 1:] == [True] * len(rest)
+    # ... and it is the carried run that does it: the same snapshot without it starts a new run
+    other.load_state(dataclasses.replace(snap, still_run=StillRun()))
+    again = [other.step(frames[i], blocks[i], timestamp=float(times[i]), depth=depth) for i in range(cut, len(frames))]
+    assert not any(r.status & StepStatus.ZERO_VELOCITY for r in again)
+    with pytest.raises(StateError, match="zero-velocity run"):
+        odo.load_state(dataclasses.replace(snap, still_run=StillRun(np.zeros((3, 8, 8), np.float32), 2)))
+    with pytest.raises(StateError, match="zero-velocity run"):
+        odo.load_state(dataclasses.replace(snap, still_run=StillRun(None, -1)))
