@@ -79,6 +79,11 @@ def test_study_json_schema_and_tables(study):
     errs_t = np.concatenate([relative_pose_error(T, est[n], delta=1).trans_errors_m for n, T in gt.items()])
     assert full["median_error_m"] == pytest.approx(np.median(errs_t))
     assert "## Per step (seed 0)" in md and "predicting no rotation / no translation (reference)" in md
+    # standing still: the held-out times are kept beside the ground truth; the tiny drives never stop
+    times = dict(np.load(out / "held_out_times.npz"))
+    assert set(times) == set(gt) and all(len(times[n]) == len(T) for n, T in gt.items())
+    assert doc["standing_still"]["segments"] is None and "## Standing still" not in md
+    assert {"dgf", "full", "imu_dead_reckoning"} <= set(doc["standing_still"]["rows"])
     assert f"| {full['median_error_m']:.4f} | {full['path_ratio']:.3f} | {full['speed_correlation']:.3f} |" in md
 
 
@@ -228,3 +233,30 @@ def test_batches_per_pass_counts_the_windows_the_dataset_makes():
     cfg = SimpleNamespace(seq_len=4, batch_size=3, data=SimpleNamespace(stride=2))
     ds = VioWindowDataset(seqs, seq_len=4, stride=2, k=10, height=16, width=32, use_depth=False)
     assert batches_per_pass(cfg, seqs) == -(-len(ds) // 3)
+
+
+def test_standing_still_pools_each_rows_speed_on_the_static_segments():
+    """A drive at 1 m/s that stops for 2 s: a row that keeps moving at 0.5 m/s there has median
+    speed 0.5 m/s and accumulates 1 m; a row that stops reads 0; the table names both."""
+    from dbvio_train.study.report import standing_still, standing_still_markdown
+
+    t = np.arange(0, 6.0001, 0.1)
+    x_gt = np.where(t < 2, t, np.where(t < 4, 2.0, 2.0 + (t - 4)))
+    x_drift = np.where(t < 2, t, np.where(t < 4, 2.0 + 0.5 * (t - 2), 3.0 + (t - 4)))
+
+    def traj(x):
+        T = np.tile(np.eye(4), (len(x), 1, 1))
+        T[:, 0, 3] = x
+        return T
+
+    gt = {"drive": traj(x_gt)}
+    st = standing_still(gt, {"drive": t}, {"stops": {"drive": traj(x_gt)}, "drifts": {"drive": traj(x_drift)},
+                                           "incomplete": {}})
+    assert st["segments"]["num_segments"] == 1 and st["segments"]["static_s"] == pytest.approx(2.0)
+    assert set(st["rows"]) == {"stops", "drifts"}  # a row without every held-out sequence is left out
+    assert st["rows"]["stops"]["speed_median_m_s"] == pytest.approx(0.0, abs=1e-9)
+    assert st["rows"]["drifts"]["speed_median_m_s"] == pytest.approx(0.5)
+    assert st["rows"]["drifts"]["path_m"] == pytest.approx(1.0)
+    md = "\n".join(standing_still_markdown({"standing_still": st, "rows": {"stops": {"label": "A"},
+                                                                           "drifts": {"label": "B"}}}))
+    assert "## Standing still (seed 0)" in md and "| B (`drifts`) | 0.500 | 0.500 | 1.00 |" in md

@@ -141,6 +141,36 @@ def translation_per_step(gt: dict[str, np.ndarray], seed0: dict[str, dict[str, n
             "rows": {k: per_step.translation_per_step(gt, est) for k, est in _complete(gt, seed0).items()}}
 
 
+def standing_still(gt: dict[str, np.ndarray], times: dict[str, np.ndarray],
+                   seed0: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
+    """Each row's seed-0 estimate on the held-out segments where the ground truth moves < 1 cm/s
+    (:mod:`dbvio_train.eval.static`: speed median / p95, the path it accumulates there), pooled over
+    the sequences.  The study evaluates the torch models, so this is the network's own estimate,
+    without the runtime's zero-velocity detector.  ``segments`` is None where nothing stands still."""
+    from dbvio_train.eval.static import combine_static_motion, static_motion
+
+    reference = combine_static_motion([static_motion(times[n], T, T) for n, T in gt.items()]).summary()
+    rows = {k: combine_static_motion([static_motion(times[n], est[n], T) for n, T in gt.items()]).summary()
+            for k, est in _complete(gt, seed0).items()}
+    return {"segments": reference if reference["num_intervals"] else None, "rows": rows}
+
+
+def standing_still_markdown(doc: dict[str, Any]) -> list[str]:
+    st = doc.get("standing_still")
+    if not st or not st["segments"]:
+        return []
+    seg = st["segments"]
+    lines = ["## Standing still (seed 0)", "",
+             f"The held-out segments where the ground truth moves < 1 cm/s ({seg['static_s']:.1f} s, "
+             f"{seg['num_segments']} segments): each row's estimated speed there and the path it accumulates. The "
+             "study runs the torch models: these are the networks' own estimates, without the runtime's zero-velocity "
+             "detector.", "", "| row | speed median (m/s) | speed p95 (m/s) | path (m) |", "|---|---:|---:|---:|"]
+    for k, r in st["rows"].items():
+        lines.append(f"| {doc['rows'][k]['label']} (`{k}`) | {r['speed_median_m_s']:.3f} | {r['speed_p95_m_s']:.3f} | "
+                     f"{r['path_m']:.2f} |")
+    return lines + [""]
+
+
 def per_step_markdown(doc: dict[str, Any]) -> str:
     from dbvio_train.eval.per_step import per_step_table
 
@@ -216,6 +246,7 @@ def write_report(runner, chosen: list[Row], runs: dict[str, list[dict]], seeds: 
     seed0 = {k: _seed0_trajectories(runner, r.get("same_as") or k) for k, r in rows.items()}
     doc["rotation_per_step"] = rotation_per_step(gt, seed0)
     doc["translation_per_step"] = translation_per_step(gt, seed0)
+    doc["standing_still"] = standing_still(gt, runner.data.held_out_times(), seed0)
     doc["plots"] = _plots(runner, rows, gt, seed0)
     write_json_atomic(runner.out / "study.json", doc)
     (runner.out / "study.md").write_text(markdown(doc, preset.paper_table))
@@ -262,5 +293,6 @@ def markdown(doc: dict[str, Any], paper_table: tuple[str, ...]) -> str:
                   "correlation of the estimated step lengths with the true ones (near 0: the row outputs a typical "
                   "speed instead of measuring it), beside predicting no rotation / no translation. r_rel and t_rel "
                   "integrate these errors.", "", per_step_markdown(doc)]
+    lines += standing_still_markdown(doc)
     lines += [f"![{Path(p).stem}]({p})" for p in doc.get("plots", [])]
     return "\n".join(lines) + "\n"

@@ -48,8 +48,8 @@ class StudyData:
     """The preset's sequences per depth source, built on first use; one source in memory at a time.
 
     The held-out ground truth (the same trajectories whatever the depth) is kept in
-    ``DIR/held_out_ground_truth.npz``, so a study whose runs are all finished reports without
-    rendering anything.
+    ``DIR/held_out_ground_truth.npz`` and its frame times in ``DIR/held_out_times.npz``, so a study
+    whose runs are all finished reports without rendering anything.
     """
 
     def __init__(self, preset: StudyPreset, progress: bool, out: Path):
@@ -58,12 +58,22 @@ class StudyData:
         self._data: tuple[list, list] | None = None
         self.build_s: dict[str, float] = {}
         self.gt_path = out / "held_out_ground_truth.npz"
+        self.times_path = out / "held_out_times.npz"
 
     def held_out_ground_truth(self) -> dict[str, np.ndarray]:
         """``{sequence name: T_world_cam (N, 4, 4)}`` of the held-out sequences, in their order."""
-        if not self.gt_path.is_file():
+        return self._held_out(self.gt_path)
+
+    def held_out_times(self) -> dict[str, np.ndarray]:
+        """``{sequence name: frame times (N,) s}`` of the held-out sequences (a folder recorded before
+        this file existed builds the data once to write it)."""
+        return self._held_out(self.times_path)
+
+    def _held_out(self, path: Path) -> dict[str, np.ndarray]:
+        if not path.is_file():
+            self._key = None  # build again: the file is written when the data is built
             self.get("rendered")
-        with np.load(self.gt_path) as z:
+        with np.load(path) as z:
             return {k: z[k] for k in z.files}
 
     def get(self, depth: str) -> tuple[list, list]:
@@ -83,11 +93,12 @@ class StudyData:
             self._data = make_datasets(plan, progress=self.progress, **kw)
             self._key = depth
             self.build_s[depth] = time.perf_counter() - t
-            if not self.gt_path.is_file():
-                self.gt_path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = self.gt_path.with_suffix(".tmp.npz")
-                np.savez_compressed(tmp, **{q.name: q.T_world_cam for q in self._data[1]})
-                tmp.replace(self.gt_path)
+            for path, field in ((self.gt_path, "T_world_cam"), (self.times_path, "times_s")):
+                if not path.is_file():
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    tmp = path.with_suffix(".tmp.npz")
+                    np.savez_compressed(tmp, **{q.name: getattr(q, field) for q in self._data[1]})
+                    tmp.replace(path)
         assert self._data is not None
         return self._data
 
