@@ -119,11 +119,9 @@ def corner_disparity_px(prev_rgb: NDArray[np.float32], rgb: NDArray[np.float32],
 
 def is_still(rows: NDArray[np.float64], prev_rgb: NDArray[np.float32] | None, rgb: NDArray[np.float32],
              opts: OdometerOptions) -> bool:
-    """Whether the frame interval is a zero-velocity one by the one-frame tests (no long baseline)."""
-    if not opts.zero_velocity or prev_rgb is None or not imu_still(rows, opts):
-        return False
-    d = corner_disparity_px(prev_rgb, rgb)
-    return d is not None and d < opts.zupt_max_disparity_px
+    """Whether the frame interval is a zero-velocity one by the one-frame tests alone: a run that
+    starts here is one interval long, and the long test needs at least two."""
+    return detect_still(rows, prev_rgb, rgb, StillRun(), opts)[0]
 
 
 @dataclass(frozen=True)

@@ -51,7 +51,8 @@ def row_entry(row: Row, runs: list[dict]) -> dict[str, Any]:
     steps = runs[0].get("steps") or {}
     entry["steps"] = int(sum(steps.values())) if steps else 0
     entry["steps_per_stage"] = steps
-    entry["stages"] = runs[0].get("stages")  # as it ran (None: recorded before runs kept their stages)
+    # as they ran (None: every run was recorded before runs kept their stages)
+    entry["stages"] = next((r["stages"] for r in runs if r.get("stages")), None)
     entry["wall_s"] = float(np.mean([r["wall_s"] for r in runs]))
     entry["frontend_wall_s"] = float(np.mean([r.get("frontend_wall_s", 0.0) for r in runs]))
     entry["seeds"] = [r.get("seed") for r in runs]
