@@ -8,9 +8,10 @@ The stream is a synthetic car drive rendered at the model's input size.  Measure
 over the same steps: the whole ``Odometer.step``, and each check on that step's inputs alone --
 ``image_status`` (on the pre-processed frame), ``depth_coverage`` (on the metric depth map),
 ``imu_status`` and ``frame_status`` (the interval's IMU rows, the recent frame intervals) and the
-covariance (``step_covariance`` + ``propagate_pose_covariance``), and the zero-velocity detector's
-two tests (``imu_still`` every step; ``corner_disparity_px``, the image test, only on steps whose
-IMU agrees with rest -- counted here as if it ran on every step, the worst case).  The sum of the pieces over the
+covariance (``step_covariance`` + ``propagate_pose_covariance``), and the zero-velocity detector
+(``detect_still``) in its worst case, counted as if on every step: the IMU agrees with rest, the
+one-frame image test fails and the long baseline's image test runs too (two Lucas-Kanade tracks;
+on a moving platform the IMU test fails first and neither runs).  The sum of the pieces over the
 step bounds the overhead from above: inside the step ``image_status`` runs in the RGB encoder's
 worker, beside the other encoder.
 """
@@ -54,7 +55,8 @@ def measure(model_dir: Path, steps: int, threads: int | None) -> dict:
     from dbvio_runtime.health import depth_coverage, frame_status, image_status, imu_status
     from dbvio_runtime.preprocess import preprocess_rgb
     from dbvio_runtime.uncertainty import propagate_pose_covariance, step_covariance
-    from dbvio_runtime.zero_velocity import corner_disparity_px, imu_still
+    from dbvio_runtime.imu import GRAVITY_M_S2
+    from dbvio_runtime.zero_velocity import StillRun, detect_still, imu_still
     from dbvio_train.data.synthetic import make_sequence
 
     odo = Odometer.from_dir(model_dir, options=OdometerOptions(threads=threads))
@@ -81,6 +83,11 @@ def measure(model_dir: Path, steps: int, threads: int | None) -> dict:
     opts, recent = odo.options, tuple(np.diff(times[:16]))
     lv = np.log(np.diag(r.covariance)) if r.covariance is not None else np.full(6, -8.0)
     P = np.eye(6) * 1e-4
+    # the detector's worst case: IMU rows at rest (so both image tests run on the moving frames)
+    rest = np.column_stack([rows[:, 0], np.zeros((len(rows), 3)), np.tile([0.0, 0.0, GRAVITY_M_S2], (len(rows), 1))])
+    long_run = StillRun(preprocess_rgb(frames[i - 2], h, w), opts.zupt_anchor_min_frames)
+    assert imu_still(rest, opts) and not detect_still(rest, prev_rgb, rgb, StillRun(), opts)[0], \
+        "the worst case needs a rest IMU and frames that fail the one-frame test"
     pieces = {
         "image_status": _median_us(lambda: image_status(rgb, opts)),
         "depth_coverage": _median_us(lambda: depth_coverage(depths[i])),
@@ -88,12 +95,16 @@ def measure(model_dir: Path, steps: int, threads: int | None) -> dict:
         "frame_status": _median_us(lambda: frame_status(0.1, recent, opts)),
         "covariance": _median_us(lambda: propagate_pose_covariance(P, r.rotvec, r.trans, step_covariance(lv, (1.0, 1.0)),
                                                                    R=r.delta[:3, :3])),  # as the odometer calls it
-        "zero_velocity_imu": _median_us(lambda: imu_still(rows, opts)),
-        "zero_velocity_image": _median_us(lambda: corner_disparity_px(prev_rgb, rgb)),
+        "zero_velocity_worst_case": _median_us(lambda: detect_still(rest, prev_rgb, rgb, long_run, opts)),
     }
     step_us = float(np.median(step_s) * 1e6)
     total = sum(pieces.values())
+    # not a piece (the worst case above contains it): the one-frame image test alone, its first interval
+    one_frame_us = _median_us(lambda: detect_still(rest, prev_rgb, rgb, StillRun(), opts))
+    from dbvio_runtime import cpu
+
     return {"model": str(model_dir), "input_hw": [h, w], "steps": len(step_s), "threads": threads,
+            "cpu": cpu.cpu_model(), "cpu_flags": cpu.reported_flags(), "zero_velocity_one_frame_us": one_frame_us,
             "step_median_us": step_us, "pieces_median_us": pieces, "pieces_total_us": total,
             "health_total_us": total - pieces["covariance"],
             "overhead_pct": 100.0 * total / step_us, "health_overhead_pct": 100.0 * (total - pieces["covariance"]) / step_us}
@@ -113,6 +124,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{res['steps']} steps, {args.threads} threads)")
     for k, v in res["pieces_median_us"].items():
         print(f"  {k:19s} {v:7.1f} us  {100 * v / res['step_median_us']:5.2f} %")
+    print(f"  (zero velocity, the one-frame image test alone: {res['zero_velocity_one_frame_us']:.1f} us)")
     print(f"  health flags + zero-velocity tests {res['health_total_us']:.1f} us = {res['health_overhead_pct']:.2f} % of the step; "
           f"with the covariance {res['overhead_pct']:.2f} %")
     if args.json:

@@ -36,8 +36,9 @@ frames are noisy.  So a step is still when all three hold:
   against 31 % for the one-frame test, without zeroing more true motion there or on the MAV demo's
   sequences, and 0.06 m more over the car demos' 8 400 intervals.
 
-The image test (the only one that costs time, ~0.3 ms at 64 x 128) runs only when the IMU test
-passes.  The defaults were first set on the synthetic world's car, MAV and hand-held motion, rendered
+The image test (the only one that costs time: 0.58 ms at 64 x 128, 1.19 ms when the long baseline's
+runs too, on a 2-vCPU AVX-512 Xeon, ``benchmarks/status_cost.py``) runs only when the IMU test passes,
+and the long one at most every ``zupt_anchor_min_frames - 1`` steps while the platform cruises.  The defaults were first set on the synthetic world's car, MAV and hand-held motion, rendered
 clean and with the wide world's imaging noise (2 064 still and 8 336 moving frame intervals): they
 flagged 94 % of the still intervals and zeroed 1.87 m of true motion in all (159 of the moving
 intervals, all slower than 1.14 m/s: the crawl into and out of a stop).  The gyro statistic and its
