@@ -51,7 +51,7 @@ def _export_small(root: Path) -> Path:
 
 
 def measure(model_dir: Path, steps: int, threads: int | None) -> dict:
-    from dbvio_runtime import Odometer, OdometerOptions
+    from dbvio_runtime import Odometer, OdometerOptions, cpu
     from dbvio_runtime.health import depth_coverage, frame_status, image_status, imu_status
     from dbvio_runtime.preprocess import preprocess_rgb
     from dbvio_runtime.uncertainty import propagate_pose_covariance, step_covariance
@@ -101,8 +101,6 @@ def measure(model_dir: Path, steps: int, threads: int | None) -> dict:
     total = sum(pieces.values())
     # not a piece (the worst case above contains it): the one-frame image test alone, its first interval
     one_frame_us = _median_us(lambda: detect_still(rest, prev_rgb, rgb, StillRun(), opts))
-    from dbvio_runtime import cpu
-
     return {"model": str(model_dir), "input_hw": [h, w], "steps": len(step_s), "threads": threads,
             "cpu": cpu.cpu_model(), "cpu_flags": cpu.reported_flags(), "zero_velocity_one_frame_us": one_frame_us,
             "step_median_us": step_us, "pieces_median_us": pieces, "pieces_total_us": total,

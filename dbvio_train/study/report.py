@@ -235,12 +235,13 @@ def write_report(runner, chosen: list[Row], runs: dict[str, list[dict]], seeds: 
     rows = {r.key: row_entry(r, runs[r.key]) for r in chosen if r.key in runs}
     preset = runner.preset
     gt = runner.data.held_out_ground_truth()  # read once, as each row's seed-0 run, for the diagnostics and plots
+    ran = ran_stages(rows)
     doc: dict[str, Any] = {
         "preset": preset.name, "commit": runner.commit, "seeds": seeds, "budget": runner.budget.to_dict(),
         "held_out_sequences": list(gt),
         "lengths_m": list(runner.data.plan.lengths_m), "config": preset.config_name,
-        "stages": ran_stages(rows) or {"frontend": stage_dict(runner.stage1), "row": stage_dict(runner.row_stage)},
-        "stages_as": "ran" if ran_stages(rows) else "planned (the config's epochs: these runs did not record theirs)",
+        "stages": ran or {"frontend": stage_dict(runner.stage1), "row": stage_dict(runner.row_stage)},
+        "stages_as": "ran" if ran else "planned (the config's epochs: these runs did not record theirs)",
         "wall_s_this_invocation": wall_s, "data_build_s": runner.data.build_s,
         "environment": environment(), "command": "dbvio-study " + " ".join(argv), "rows": rows,
     }
