@@ -11,7 +11,9 @@ over the same steps: the whole ``Odometer.step``, and each check on that step's 
 covariance (``step_covariance`` + ``propagate_pose_covariance``), and the zero-velocity detector
 (``detect_still``) in its worst case, counted as if on every step: the IMU agrees with rest, the
 one-frame image test fails and the long baseline's image test runs too (two Lucas-Kanade tracks;
-on a moving platform the IMU test fails first and neither runs).  The sum of the pieces over the
+on a moving platform the IMU test fails first and neither runs).  Beside it, the image test alone
+as shipped (on the frames shrunk to ``zero_velocity.TRACK_WIDTH_PX``) and at the input size (as
+before that), in the same run: they differ only where the input is wider than 128 px.  The sum of the pieces over the
 step bounds the overhead from above: inside the step ``image_status`` runs in the RGB encoder's
 worker, beside the other encoder.
 """
@@ -56,7 +58,7 @@ def measure(model_dir: Path, steps: int, threads: int | None) -> dict:
     from dbvio_runtime.preprocess import preprocess_rgb
     from dbvio_runtime.uncertainty import propagate_pose_covariance, step_covariance
     from dbvio_runtime.imu import GRAVITY_M_S2
-    from dbvio_runtime.zero_velocity import StillRun, detect_still, imu_still
+    from dbvio_runtime.zero_velocity import TRACK_WIDTH_PX, StillRun, corner_disparity_px, detect_still, imu_still
     from dbvio_train.data.synthetic import make_sequence
 
     odo = Odometer.from_dir(model_dir, options=OdometerOptions(threads=threads))
@@ -101,8 +103,14 @@ def measure(model_dir: Path, steps: int, threads: int | None) -> dict:
     total = sum(pieces.values())
     # not a piece (the worst case above contains it): the one-frame image test alone, its first interval
     one_frame_us = _median_us(lambda: detect_still(rest, prev_rgb, rgb, StillRun(), opts))
+    # the image test itself as shipped (tracked on the frames shrunk to TRACK_WIDTH_PX) and at the
+    # input size (how it ran before; the same where the input is no wider), side by side
+    image_test_us = {
+        f"tracked at {TRACK_WIDTH_PX} px wide": _median_us(lambda: corner_disparity_px(prev_rgb, rgb)),
+        "tracked at the input size": _median_us(lambda: corner_disparity_px(prev_rgb, rgb, track_width_px=None))}
     return {"model": str(model_dir), "input_hw": [h, w], "steps": len(step_s), "threads": threads,
             "cpu": cpu.cpu_model(), "cpu_flags": cpu.reported_flags(), "zero_velocity_one_frame_us": one_frame_us,
+            "zero_velocity_image_test_us": image_test_us,
             "step_median_us": step_us, "pieces_median_us": pieces, "pieces_total_us": total,
             "health_total_us": total - pieces["covariance"],
             "overhead_pct": 100.0 * total / step_us, "health_overhead_pct": 100.0 * (total - pieces["covariance"]) / step_us}
@@ -123,6 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     for k, v in res["pieces_median_us"].items():
         print(f"  {k:19s} {v:7.1f} us  {100 * v / res['step_median_us']:5.2f} %")
     print(f"  (zero velocity, the one-frame image test alone: {res['zero_velocity_one_frame_us']:.1f} us)")
+    for k, v in res["zero_velocity_image_test_us"].items():
+        print(f"  (the image test, {k}: {v:.1f} us)")
     print(f"  health flags + zero-velocity tests {res['health_total_us']:.1f} us = {res['health_overhead_pct']:.2f} % of the step; "
           f"with the covariance {res['overhead_pct']:.2f} %")
     if args.json:

@@ -110,8 +110,8 @@ class OdometerOptions:
     #: turn-on accelerometer bias of a MEMS unit, e.g. the ADIS16448's 16 mg = 0.16 m/s^2; a unit with a
     #: larger bias or scale error never passes: raise it to its datasheet figure) ...
     zupt_max_acc_deviation_m_s2: float = 0.25
-    #: ... and the 90th percentile of tracked corners' displacement is below this (px at the
-    #: network's input size)
+    #: ... and the 90th percentile of tracked corners' displacement is below this (px of the frame
+    #: shrunk to 128 px wide, zero_velocity.TRACK_WIDTH_PX: the same angle at every input size)
     zupt_max_disparity_px: float = 0.2
     #: ... or, once the IMU has agreed with rest for this many frame intervals, the same percentile
     #: tracked from the frame where that began is below ``zupt_max_anchor_disparity_px`` (a noisy

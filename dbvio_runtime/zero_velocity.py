@@ -20,7 +20,7 @@ frames are noisy.  So a step is still when all three hold:
   only as a^2 / 2g, so gentle horizontal acceleration, below ~1 m/s^2, is left to the image test --
   without an attitude the IMU cannot tell a tilt from an acceleration);
 * image: the 90th percentile of the displacement of up to 64 corners tracked from the previous
-  frame to this one (pyramidal Lucas-Kanade at the network's input size) is below
+  frame to this one (pyramidal Lucas-Kanade on the frame shrunk to :data:`TRACK_WIDTH_PX`) is below
   ``zupt_max_disparity_px``.  A high percentile, not the median: while driving, the median corner
   can sit on the distant horizon and barely move, the near ones do not.  Or, for a noisy sensor, the
   same over a longer baseline (:class:`StillRun`): once the IMU has agreed with rest for
@@ -38,7 +38,8 @@ frames are noisy.  So a step is still when all three hold:
 
 The image test (the only one that costs time: 0.58 ms at 64 x 128, 1.19 ms when the long baseline's
 runs too, on a 2-vCPU AVX-512 Xeon, ``benchmarks/status_cost.py``) runs only when the IMU test passes,
-and the long one at most every ``zupt_anchor_min_frames - 1`` steps while the platform cruises.  The defaults were first set on the synthetic world's car, MAV and hand-held motion, rendered
+and the long one at most every ``zupt_anchor_min_frames - 1`` steps while the platform cruises.
+The defaults were first set on the synthetic world's car, MAV and hand-held motion, rendered
 clean and with the wide world's imaging noise (2 064 still and 8 336 moving frame intervals): they
 flagged 94 % of the still intervals and zeroed 1.87 m of true motion in all (159 of the moving
 intervals, all slower than 1.14 m/s: the crawl into and out of a stop).  The gyro statistic and its
@@ -67,11 +68,17 @@ from .imu import GRAVITY_M_S2
 if TYPE_CHECKING:
     from .options import OdometerOptions
 
-__all__ = ["StillRun", "corner_disparity_px", "detect_still", "imu_still", "imu_statistics", "is_still"]
+__all__ = ["TRACK_WIDTH_PX", "StillRun", "corner_disparity_px", "corner_tracks", "detect_still", "imu_still",
+           "imu_statistics", "is_still"]
 
 #: corners tracked for the image test, and the fewest that must track for it to say "still"
 _MAX_CORNERS = 64
 _MIN_TRACKED = 8
+#: the image tests track at this width (px): wider frames are shrunk to it first.  Their thresholds
+#: are pixels at this width (where they were tuned: the demo's 64 x 128 input), so they mean the same
+#: angle at every input size, and the corner search, which grows with the pixel count (4.9 ms at
+#: 256 x 512 against 0.1 ms at 64 x 128 on a 2-vCPU Xeon), costs the same too.
+TRACK_WIDTH_PX = 128
 
 
 def imu_statistics(rows: NDArray[np.float64]) -> tuple[float, float]:
@@ -92,21 +99,29 @@ def imu_still(rows: NDArray[np.float64], opts: OdometerOptions) -> bool:
     return gyro < opts.zupt_max_gyro_rad_s and acc_dev < opts.zupt_max_acc_deviation_m_s2
 
 
-def _grey_u8(rgb: NDArray[np.float32]) -> NDArray[np.uint8]:
-    """A pre-processed frame ``(3, h, w) = x/255 - 0.5`` as the 8-bit grey image OpenCV tracks on."""
-    return np.clip((rgb.mean(axis=0) + 0.5) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+def _grey_u8(rgb: NDArray[np.float32], track_width_px: int | None = TRACK_WIDTH_PX) -> NDArray[np.uint8]:
+    """A pre-processed frame ``(3, h, w) = x/255 - 0.5`` as the 8-bit grey image OpenCV tracks on,
+    shrunk (area-averaged, aspect kept) to ``track_width_px`` when wider (None: as it is)."""
+    grey = rgb.mean(axis=0)
+    h, w = grey.shape
+    if track_width_px is not None and w > track_width_px:
+        import cv2
+
+        size = (track_width_px, max(1, round(h * track_width_px / w)))
+        grey = cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
+    return np.clip((grey + 0.5) * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
-def corner_disparity_px(prev_rgb: NDArray[np.float32], rgb: NDArray[np.float32],
-                        percentile: float = 90.0) -> float | None:
-    """The ``percentile`` of the displacement (px) of corners tracked from ``prev_rgb`` to ``rgb``.
-
-    Both are pre-processed frames ``(3, h, w)``.  None when fewer than 8 corners track (a
-    textureless or changed view: the image cannot confirm standing still).
-    """
+def corner_tracks(prev_rgb: NDArray[np.float32], rgb: NDArray[np.float32],
+                  track_width_px: int | None = TRACK_WIDTH_PX
+                  ) -> tuple[NDArray[np.float32], NDArray[np.float32]] | None:
+    """Corners of ``prev_rgb`` and where pyramidal Lucas-Kanade finds them in ``rgb``: two ``(n, 2)``
+    arrays (x, y px at the tracking width, :data:`TRACK_WIDTH_PX`) of the tracked ones.  Both are
+    pre-processed frames ``(3, h, w)``.  None when fewer than 8 corners track (a textureless or
+    changed view: the image cannot confirm standing still)."""
     import cv2
 
-    a, b = _grey_u8(prev_rgb), _grey_u8(rgb)
+    a, b = _grey_u8(prev_rgb, track_width_px), _grey_u8(rgb, track_width_px)
     pts = cv2.goodFeaturesToTrack(a, maxCorners=_MAX_CORNERS, qualityLevel=0.01, minDistance=3)
     if pts is None or len(pts) < _MIN_TRACKED:
         return None
@@ -114,8 +129,17 @@ def corner_disparity_px(prev_rgb: NDArray[np.float32], rgb: NDArray[np.float32],
     ok = ok.ravel() == 1
     if int(ok.sum()) < _MIN_TRACKED:
         return None
-    d = np.linalg.norm((nxt - pts).reshape(-1, 2)[ok], axis=1)
-    return float(np.percentile(d, percentile))
+    return pts.reshape(-1, 2)[ok], nxt.reshape(-1, 2)[ok]
+
+
+def corner_disparity_px(prev_rgb: NDArray[np.float32], rgb: NDArray[np.float32],
+                        percentile: float = 90.0, track_width_px: int | None = TRACK_WIDTH_PX) -> float | None:
+    """The ``percentile`` of the displacement (px at the tracking width) of corners tracked from
+    ``prev_rgb`` to ``rgb`` (:func:`corner_tracks`; None when it finds too few)."""
+    tracks = corner_tracks(prev_rgb, rgb, track_width_px)
+    if tracks is None:
+        return None
+    return float(np.percentile(np.linalg.norm(tracks[1] - tracks[0], axis=1), percentile))
 
 
 def is_still(rows: NDArray[np.float64], prev_rgb: NDArray[np.float32] | None, rgb: NDArray[np.float32],

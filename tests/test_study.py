@@ -235,6 +235,21 @@ def test_batches_per_pass_counts_the_windows_the_dataset_makes():
     assert batches_per_pass(cfg, seqs) == -(-len(ds) // 3)
 
 
+def test_the_runner_counts_the_training_windows_once_per_depth_source(tmp_path, monkeypatch):
+    """A learned row's front-end, its row stage and VS-VIO all fit their stages to the same windows:
+    counted once per depth source, the stages are those of that count."""
+    import dbvio_train.study.runner as runner_mod
+
+    calls = []
+    real = runner_mod.batches_per_pass
+    monkeypatch.setattr(runner_mod, "batches_per_pass", lambda cfg, seqs: calls.append(len(seqs)) or real(cfg, seqs))
+    r = runner_mod.StudyRunner(get_preset("tiny"), tmp_path, BUDGETS["tiny"], progress=False)
+    first = r.fitted_stages("rendered")
+    assert r.fitted_stages("rendered") == first and r.per_pass("rendered") == r.per_pass("rendered")
+    assert len(calls) == 1
+    assert first == get_preset("tiny").stages(BUDGETS["tiny"], real(r.base, r.data.get("rendered")[0]))
+
+
 def test_standing_still_pools_each_rows_speed_on_the_static_segments():
     """A drive at 1 m/s that stops for 2 s: a row that keeps moving at 0.5 m/s there has median
     speed 0.5 m/s and accumulates 1 m; a row that stops reads 0; the table names both."""

@@ -74,6 +74,29 @@ def test_corner_disparity_measures_image_motion_in_pixels():
     assert corner_disparity_px(flat, flat) is None  # nothing to track: the image cannot confirm rest
 
 
+def test_the_image_test_measures_pixels_at_the_tracking_width_at_every_input_size():
+    """A 256 x 512 network input is tracked shrunk to 128 px wide: a 4 px shift there is the 1 px of the
+    64 x 128 frame (the same angle, so the thresholds tuned at 64 x 128 mean the same), and the
+    full-resolution search, which costs ~40x more, is not what decides."""
+    import cv2
+
+    from dbvio_runtime.zero_velocity import TRACK_WIDTH_PX, corner_tracks
+
+    img = _texture(256, 512, seed=3)
+    frame, shifted = img[:, :, :512], img[:, :, 4:516]
+    assert corner_disparity_px(frame, shifted) == pytest.approx(4.0 * TRACK_WIDTH_PX / 512, abs=0.15)
+    assert corner_disparity_px(frame, shifted, track_width_px=None) == pytest.approx(4.0, abs=0.4)
+    small = np.stack([cv2.resize(c, (128, 64), interpolation=cv2.INTER_AREA) for c in frame])
+    p, _ = corner_tracks(frame, frame.copy())
+    assert p[:, 0].max() < 128 and p[:, 1].max() < 64  # corners live in the tracking frame
+    # the decision on the large frames is the one on the same view at 64 x 128
+    rest = _imu(noise=0.005)
+    for b in (frame.copy(), shifted):
+        b_small = np.stack([cv2.resize(c, (128, 64), interpolation=cv2.INTER_AREA) for c in b])
+        assert is_still(rest, frame, b, OPTS) == is_still(rest, small, b_small, OPTS)
+    assert is_still(rest, frame, frame.copy(), OPTS) and not is_still(rest, frame, shifted, OPTS)
+
+
 def test_still_needs_imu_and_image_to_agree():
     img = _texture()
     frame, moved = img[:, :, :128], img[:, :, 2:130]

@@ -180,6 +180,7 @@ class StudyRunner:
         self.stage1, self.row_stage = preset.stages(budget)
         self.data = StudyData(preset, progress, self.out)
         self.commit = git_commit() or ""
+        self._per_pass: dict[str, int] = {}
         self._check_plan()
 
     # ------------------------------------------------------------------ bookkeeping
@@ -213,10 +214,16 @@ class StudyRunner:
         if self.progress:
             print(f"[dbvio-study] {msg}", flush=True)
 
-    def fitted_stages(self, train_seqs: list, per_pass: int | None = None) -> tuple[Any, Any]:
-        """``(stage 1, row stage)`` with the budget's steps, as many epochs as the data needs to hold them
-        (``per_pass``: :func:`batches_per_pass` of ``train_seqs``, when the caller has it already)."""
-        return self.preset.stages(self.budget, per_pass or batches_per_pass(self.base, train_seqs))
+    def per_pass(self, depth: str) -> int:
+        """:func:`batches_per_pass` of the training sequences with ``depth`` (counted once per runner)."""
+        if depth not in self._per_pass:
+            self._per_pass[depth] = batches_per_pass(self.base, self.data.get(depth)[0])
+        return self._per_pass[depth]
+
+    def fitted_stages(self, depth: str) -> tuple[Any, Any]:
+        """``(stage 1, row stage)`` with the budget's steps, as many epochs as the training data with
+        ``depth`` needs to hold them."""
+        return self.preset.stages(self.budget, self.per_pass(depth))
 
     # ------------------------------------------------------------------ learned rows
     def frontend(self, fe: str, depth: str, dgf: bool, seed: int) -> tuple[Path, dict]:
@@ -227,7 +234,7 @@ class StudyRunner:
         if info_path.is_file() and final.is_file():
             return final, json.loads(info_path.read_text())
         train_seqs, _ = self.data.get(depth)
-        stage1, _ = self.fitted_stages(train_seqs)
+        stage1, _ = self.fitted_stages(depth)
         cfg = _train_config(self.base, {**FRONTEND_SCAFFOLD, "use_dgf": dgf}, (stage1,), seed)
         self._log(f"front-end {fe} seed {seed}: {self.budget.frontend_steps} steps in {stage1.epochs} epochs")
         t = time.perf_counter()
@@ -249,7 +256,7 @@ class StudyRunner:
         dgf = row.switches[1]
         fe_path, fe_info = self.frontend(row.frontend, row.depth, dgf, seed)
         overrides = row.model_overrides()
-        stage1, row_stage = self.fitted_stages(train_seqs)
+        stage1, row_stage = self.fitted_stages(row.depth)
         stage = dataclasses.replace(row_stage, decoder="dual" if overrides["use_db"] else "single",
                                     age_init=row.age_init, use_age=row.attitude_input)
         cfg = _train_config(self.base, overrides, (stage,), seed, init_frontend=fe_path)
@@ -271,8 +278,8 @@ class StudyRunner:
         base = self.base.model_config()
         model = {"preset": self.base.model.get("preset", "small"), **ModelConfig.vsvio(base).to_dict()}
         # as many steps as a row's front-end and decoder stages together ran (to within one per epoch)
-        per_pass = batches_per_pass(self.base, train_seqs)
-        steps = sum(st.epochs * st.steps_per_epoch for st in self.fitted_stages(train_seqs, per_pass))
+        per_pass = self.per_pass(row.depth)
+        steps = sum(st.epochs * st.steps_per_epoch for st in self.fitted_stages(row.depth))
         stage = dataclasses.replace(spread(self.base.stages[0], steps, per_pass), name="vsvio", decoder="single")
         cfg = _train_config(self.base, model, (stage,), seed)
         self._log(f"row vsvio seed {seed}: {steps} steps end to end")
