@@ -160,6 +160,29 @@ def test_the_long_baseline_does_not_zero_slow_constant_motion():
     assert runs[N_ANCHOR - 1].anchor_rgb is frames[N_ANCHOR - 1]
 
 
+def test_the_statistic_experiment_replays_the_shipped_detector():
+    """benchmarks/zupt_motion_fit.py swaps the image statistic inside a replay of detect_still: with the
+    shipped statistic and thresholds the replay flags exactly what detect_still flags (jitter at rest,
+    then creep), and a fitted similarity recovers an exact similarity's displacement."""
+    from benchmarks.zupt_motion_fit import _fit_displacement, simulate, statistic
+    from dbvio_runtime.zero_velocity import corner_tracks
+
+    img = _texture()
+    frames = [_shifted(img, 0.15 * (-1) ** i) for i in range(N_ANCHOR + 4)]
+    frames += [_shifted(img, 0.15 + 0.3 * i) for i in range(1, 2 * N_ANCHOR)]
+    flags, _ = _detect_run(frames)
+    p90 = lambda i, j: statistic(corner_tracks(frames[i], frames[j]), "p90")  # noqa: E731
+    replay = simulate(np.ones(len(frames) - 1, bool), p90, OPTS.zupt_max_disparity_px,
+                      OPTS.zupt_max_anchor_disparity_px, OPTS.zupt_anchor_min_frames)
+    assert replay.tolist() == flags and any(flags) and not all(flags)
+    rng = np.random.default_rng(0)
+    p = rng.uniform(0, 100, (40, 2))
+    a, b, t = 1.01 * np.cos(0.02), 1.01 * np.sin(0.02), np.array([0.5, -0.3])
+    q = p @ np.array([[a, b], [-b, a]]) + t
+    for model in ("similarity", "affine"):
+        np.testing.assert_allclose(_fit_displacement(p, q, model), np.linalg.norm(q - p, axis=1), atol=1e-9)
+
+
 def test_a_moving_imu_ends_the_run():
     img = _texture()
     frame = img[:, :, :128]
