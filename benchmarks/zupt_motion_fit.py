@@ -75,10 +75,22 @@ LONG_PX = (0.2, 0.3, 0.4, 0.5, 0.7)
 ANCHOR_FRAMES = 6
 
 
+#: the growth test's grid: (intervals it needs, largest ratio of the full baseline's statistic to
+#: the half baseline's, largest full-baseline statistic px)
+GROWTH = tuple((n, r, cap) for n in (8, 12) for r in (1.2, 1.4) for cap in (2.0, 3.0, 5.0))
+
+
 def simulate(imu_ok: np.ndarray, stat: Callable[[int, int], float], one_px: float, long_px: float,
-             min_frames: int = ANCHOR_FRAMES) -> np.ndarray:
+             min_frames: int = ANCHOR_FRAMES, growth: tuple[int, float, float] | None = None) -> np.ndarray:
     """:func:`dbvio_runtime.zero_velocity.detect_still` along a sequence, its image statistic
-    ``stat(i, j)`` (frame i to frame j) and thresholds swapped: per frame interval, still or not."""
+    ``stat(i, j)`` (frame i to frame j) and thresholds swapped: per frame interval, still or not.
+
+    ``growth`` = ``(n, ratio, cap_px)`` adds a test for a sensor whose jitter exceeds the long
+    test's threshold: motion makes the statistic from the run's first frame grow with the baseline
+    (x2 from half to full at constant velocity), noise does not.  Where the long test fails, the
+    run is kept (not restarted) until it is ``n`` intervals long; from then on the interval is still
+    when the statistic over the whole run is below ``cap_px`` and below ``ratio`` times that over
+    its first half, else the run restarts as in the runtime."""
     flags = np.zeros(len(imu_ok), bool)
     anchor, frames = None, 0
     for k, ok in enumerate(imu_ok):  # interval k: frame k -> k + 1
@@ -94,6 +106,14 @@ def simulate(imu_ok: np.ndarray, stat: Callable[[int, int], float], one_px: floa
         if stat(anchor, k + 1) < long_px:
             flags[k] = True
             continue
+        if growth is not None:
+            n, ratio, cap = growth
+            if frames < n:
+                continue
+            full, half = stat(anchor, k + 1), stat(anchor, anchor + (frames + 1) // 2)
+            if full < cap and full < ratio * half:
+                flags[k] = True
+                continue
         anchor, frames = k, 1
     return flags
 
@@ -133,6 +153,10 @@ def sequence_flags(seq_dir: Path, height: int, width: int,
         for one in ONE_FRAME_PX:
             for long in LONG_PX:
                 out[f"{kind} one<{one} long<{long}"] = simulate(imu_ok, stat, one, long).astype(np.float64)
+        if kind == "p90":  # the growth test beside the shipped thresholds
+            for g in GROWTH:
+                out[f"p90 0.2/0.5 growth n{g[0]} r{g[1]} cap{g[2]}"] = simulate(
+                    imu_ok, stat, 0.2, 0.5, growth=g).astype(np.float64)
     step_m = np.linalg.norm(np.diff(seq.T_world_cam[:, :3, 3], axis=0), axis=1)
     out["step_m"], out["speed_m_s"] = step_m, step_m / np.diff(seq.times_s)
     return out
