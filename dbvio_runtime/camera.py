@@ -159,6 +159,28 @@ class CameraModel:
 
 
 # ---------------------------------------------------------------------- remap into the virtual camera
+#: below this fraction of the virtual view seen by the real camera, :class:`PartialViewWarning`
+MIN_VIEW_COVERAGE = 0.95
+
+
+class PartialViewWarning(UserWarning):
+    """The real camera sees only part of the model's virtual view (its field of view is narrower, or
+    its principal point is far off-centre): the rest of every remapped frame is black.
+
+    Why a warning: the network was trained on frames that fill the view.  On two wide-world held-out
+    drives whose sensors saw 76-79 % of it, a model trained on full views scored 36-43 % t_rel, and
+    11-12 % on the same drives with the whole view seen (README, "The wide world").  Remedy: a
+    model whose virtual camera (``preprocessing.camera`` in its manifest) lies inside this camera's
+    view.  ``coverage`` is the fraction seen."""
+
+    def __init__(self, coverage: float, camera: str):
+        self.coverage = coverage
+        super().__init__(f"the camera{(' (' + camera + ')') if camera else ''} sees {100 * coverage:.0f} % of the "
+                         f"model's virtual view (< {100 * MIN_VIEW_COVERAGE:.0f} %): the rest of each frame is black, "
+                         "which the network was not trained on; expect larger errors (use a model whose virtual "
+                         "camera lies inside this camera's view)")
+
+
 class CameraRemap:
     """One precomputed map from a real camera into the model's virtual camera (pinhole, or the
     training camera's own distortion when it had one).

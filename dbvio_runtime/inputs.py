@@ -27,6 +27,7 @@
 from __future__ import annotations
 
 import numbers
+import warnings
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -80,7 +81,7 @@ class Rig:
     @classmethod
     def create(cls, manifest: Manifest, camera: Any = None, T_body_cam: ArrayLike | None = None,
                time_offset_s: float = 0.0) -> Rig:
-        from .camera import CameraModel, CameraRemap, check_rigid
+        from .camera import MIN_VIEW_COVERAGE, CameraModel, CameraRemap, PartialViewWarning, check_rigid
         from .errors import CameraMismatchError, DbvioRuntimeError
 
         remap = None
@@ -91,6 +92,8 @@ class Rig:
                 raise CameraMismatchError("camera given, but the model folder records no virtual camera "
                                           "(preprocessing.camera): re-export it with this version to remap frames")
             remap = CameraRemap(camera, manifest.camera)
+            if remap.coverage < MIN_VIEW_COVERAGE:
+                warnings.warn(PartialViewWarning(remap.coverage, camera.source), stacklevel=2)
         if T_body_cam is None:
             T = np.array(manifest.T_body_cam, dtype=np.float64)
         else:

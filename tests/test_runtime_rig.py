@@ -10,7 +10,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from dbvio_runtime import Odometer, OdometerOptions  # noqa: E402
-from dbvio_runtime.camera import CameraModel, CameraRemap  # noqa: E402
+from dbvio_runtime.camera import MIN_VIEW_COVERAGE, CameraModel, CameraRemap, PartialViewWarning  # noqa: E402
 from dbvio_runtime.cli import main as run_main  # noqa: E402
 from dbvio_runtime.cli import parse_depth_mode, run_sequence  # noqa: E402
 from dbvio_runtime.errors import CameraMismatchError, DbvioRuntimeError, FrameRateError, InputError  # noqa: E402
@@ -126,6 +126,25 @@ def test_remap_shows_the_network_the_virtual_cameras_view(model_dir, train_seq):
     odo = Odometer.from_dir(model_dir, options=OdometerOptions(threads=1), camera=real)
     with pytest.raises(CameraMismatchError, match="200x120"):
         odo.step(train_seq.load_rgb(0), train_seq.imu[:60], timestamp=0.0, depth=train_seq.load_depth(0))
+
+
+def test_a_camera_that_sees_part_of_the_virtual_view_is_warned_about(model_dir, train_seq):
+    """A narrower lens leaves the rest of every remapped frame black, which the network never saw
+    (36-43 % t_rel against 11-12 % with the whole view, README): the odometer warns, naming the
+    fraction; a wider lens, which sees all of it, does not."""
+    import warnings
+
+    virt = train_seq.camera
+    narrow = CameraModel(virt.width, virt.height, virt.fx * 1.3, virt.fy * 1.3, virt.cx, virt.cy, source="narrow.yaml")
+    wide = CameraModel(virt.width, virt.height, virt.fx * 0.8, virt.fy * 0.8, virt.cx, virt.cy)
+    expected = CameraRemap(narrow, virt).coverage
+    assert 0.5 < expected < MIN_VIEW_COVERAGE and CameraRemap(wide, virt).coverage == 1.0
+    with pytest.warns(PartialViewWarning, match=r"narrow\.yaml.* sees 59 %") as rec:
+        odo = Odometer.from_dir(model_dir, options=OdometerOptions(threads=1), camera=narrow)
+    assert rec[0].message.coverage == odo.rig.remap.coverage == pytest.approx(expected, abs=0.01)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PartialViewWarning)
+        Odometer.from_dir(model_dir, options=OdometerOptions(threads=1), camera=wide)
 
 
 def test_camera_needs_a_manifest_camera(tmp_path):

@@ -173,7 +173,12 @@ Range = tuple[float, float]
 class ImagingConfig:
     """Ranges a sequence's sensor and imaging chain are drawn from (uniform unless said)."""
 
-    focal_scale: Range = (0.8, 1.25)  # sensor focal / virtual focal, at the same angular resolution
+    #: sensor focal / virtual focal, at the same angular resolution.  At most 1: the sensor sees the
+    #: whole virtual view.  Up to 1.25 (until this was measured) a narrower sensor left 20-25 % of the
+    #: virtual image black; on two wide held-out drives so drawn (76-79 % of the view) the same imaging
+    #: chain with a full view cut t_rel from 36-43 % to 11-12 % for a model trained without borders
+    #: (README, "The wide world").  The runtime warns about such a camera (``inputs.Rig.create``).
+    focal_scale: Range = (0.8, 1.0)
     resolution_scale: Range = (1.0, 1.5)  # sensor pixels / virtual pixels, per axis
     principal_offset: float = 0.03  # |offset| of the principal point, fraction of the size
     p_radtan: float = 0.45
