@@ -149,3 +149,15 @@ def test_make_sequence_with_imaging_keeps_the_default_and_records_the_sensor():
     assert (depth > 0).mean() > 0.5
     np.testing.assert_array_equal(img, make_sequence("mav", seconds=1.0, height=32, width=64, seed=6,
                                                      imaging="ood").load_rgb(3))  # deterministic
+
+
+def test_a_recorded_imaging_chain_reads_back_as_drawn():
+    """benchmarks/partial_view.py re-renders held-out drives from their results.json record: the record
+    must give back the very sensor and chain that were drawn."""
+    import json
+
+    from benchmarks.partial_view import recorded_imaging
+
+    for family in ("train", "ood"):
+        p = imf.sample_camera_and_imaging(np.random.default_rng(11), VIRTUAL, family)
+        assert recorded_imaging(json.loads(json.dumps(p.to_dict()))) == p
