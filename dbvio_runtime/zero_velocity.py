@@ -102,13 +102,16 @@ def imu_still(rows: NDArray[np.float64], opts: OdometerOptions) -> bool:
 def _grey_u8(rgb: NDArray[np.float32], track_width_px: int | None = TRACK_WIDTH_PX) -> NDArray[np.uint8]:
     """A pre-processed frame ``(3, h, w) = x/255 - 0.5`` as the 8-bit grey image OpenCV tracks on,
     shrunk (area-averaged, aspect kept) to ``track_width_px`` when wider (None: as it is)."""
-    grey = rgb.mean(axis=0)
-    h, w = grey.shape
+    _, h, w = rgb.shape
     if track_width_px is not None and w > track_width_px:
         import cv2
 
+        # shrink each channel, then average (the same grey as the other order: both are linear),
+        # so the average runs on the small images
         size = (track_width_px, max(1, round(h * track_width_px / w)))
-        grey = cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
+        grey = sum(cv2.resize(c, size, interpolation=cv2.INTER_AREA) for c in rgb) / np.float32(rgb.shape[0])
+    else:
+        grey = rgb.mean(axis=0)
     return np.clip((grey + 0.5) * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
