@@ -34,7 +34,7 @@ import numpy as np
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.zupt_tuning import _pool, score_flags  # noqa: E402
+from benchmarks.zupt_tuning import _pool, score_flags, score_line  # noqa: E402
 
 
 def _fit_displacement(p: np.ndarray, q: np.ndarray, model: str) -> np.ndarray:
@@ -190,9 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     for g, rows in table.items():
         print(f"== {g}")
         for name, s in rows.items():
-            print(f"  {name:32s} caught {s['caught_fraction']:.3f} of {s['still_intervals']:5d}  "
-                  f"false {s['false_flags']:4d}  zeroed {s['true_motion_zeroed_m']:.3f} m  "
-                  f"fastest {s['fastest_zeroed_m_s']:.3f} m/s")
+            print(score_line(name, s, 32))
     if args.json:
         args.json.write_text(json.dumps(doc, indent=1))
     return 0

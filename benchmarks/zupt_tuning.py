@@ -113,6 +113,13 @@ def score_flags(feats: dict[str, np.ndarray], flags: np.ndarray, still_m_s: floa
             "fastest_zeroed_m_s": float(feats["speed_m_s"][wrong].max()) if wrong.any() else 0.0}
 
 
+def score_line(name: str, s: dict[str, Any], width: int = 16) -> str:
+    """One scored variant as a printed line."""
+    return (f"  {name:{width}s} caught {s['caught_fraction']:.3f} of {s['still_intervals']:5d}  "
+            f"false {s['false_flags']:4d}  zeroed {s['true_motion_zeroed_m']:.3f} m  "
+            f"fastest {s['fastest_zeroed_m_s']:.3f} m/s")
+
+
 def _pool(per: dict[str, dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     return {k: np.concatenate([f[k] for f in per.values()]) for k in next(iter(per.values()))}
 
@@ -162,8 +169,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"== {gname}: {g['intervals']} intervals, {g['still_intervals']} still; still p50/p90/p99: "
               + ", ".join(f"{k} {np.round(v, 4).tolist()}" for k, v in (g["still_statistics"] or {}).items()))
         for name, s in {**g["variants"], **g["runtime"]}.items():
-            print(f"  {name:16s} caught {s['caught_fraction']:.3f}  false {s['false_flags']:4d}  "
-                  f"zeroed {s['true_motion_zeroed_m']:.3f} m  fastest {s['fastest_zeroed_m_s']:.3f} m/s")
+            print(score_line(name, s))
     if args.json:
         args.json.write_text(json.dumps(doc, indent=1))
     return 0
