@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     res = json.loads((args.demo / "results.json").read_text())
     plan = demo.PLANS[(res["preset"], False)]
     specs = {f"{split}_{kw['preset']}_s{kw['seed']}": kw
-             for split, kw in demo.dataset_specs(plan, 0, res["world"]["name"])}
+             for split, kw in demo.dataset_specs(plan, 0, res["world"]["name"], tuple(res["world"].get("without", ())))}
     out: dict[str, Any] = {"demo": str(args.demo), "demo_commit": res["commit"], "commit": git_commit(),
                            "models": models, "environment": {"cpu_flags": cpu.reported_flags()}, "sequences": {}}
     with tempfile.TemporaryDirectory() as tmp:
