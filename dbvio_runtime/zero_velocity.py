@@ -37,7 +37,8 @@ frames are noisy.  So a step is still when all three hold:
   sequences, and 0.06 m more over the car demos' 8 400 intervals.
 
 The image test (the only one that costs time: 0.58 ms at 64 x 128, 1.19 ms when the long baseline's
-runs too, on a 2-vCPU AVX-512 Xeon, ``benchmarks/status_cost.py``) runs only when the IMU test passes,
+runs too, on a 2-vCPU AVX-512 Xeon, ``benchmarks/status_cost.py``; 2.7 / 5.6 ms at 256 x 512, where
+tracking at the input size had cost 6.6 ms against 3.0 for the one test) runs only when the IMU test passes,
 and the long one at most every ``zupt_anchor_min_frames - 1`` steps while the platform cruises.
 The defaults were first set on the synthetic world's car, MAV and hand-held motion, rendered
 clean and with the wide world's imaging noise (2 064 still and 8 336 moving frame intervals): they
