@@ -11,7 +11,9 @@ over the same steps: the whole ``Odometer.step``, and each check on that step's 
 covariance (``step_covariance`` + ``propagate_pose_covariance``), and the zero-velocity detector
 (``detect_still``) in its worst case, counted as if on every step: the IMU agrees with rest, the
 one-frame image test fails and the long baseline's image test runs too (two Lucas-Kanade tracks;
-on a moving platform the IMU test fails first and neither runs).  Beside it, the image test alone
+on a moving platform the IMU test fails first and neither runs), inside a run (the previous frame's
+and the anchor's track images come from the run: only the current frame is converted); the one-frame
+test at a run's first interval converts both frames.  Beside it, the image test alone
 as shipped (on the frames shrunk to ``zero_velocity.TRACK_WIDTH_PX``) and at the input size (as
 before that), in the same run: they differ only where the input is wider than 128 px.  The sum of the pieces over the
 step bounds the overhead from above: inside the step ``image_status`` runs in the RGB encoder's
@@ -58,7 +60,8 @@ def measure(model_dir: Path, steps: int, threads: int | None) -> dict:
     from dbvio_runtime.preprocess import preprocess_rgb
     from dbvio_runtime.uncertainty import propagate_pose_covariance, step_covariance
     from dbvio_runtime.imu import GRAVITY_M_S2
-    from dbvio_runtime.zero_velocity import TRACK_WIDTH_PX, StillRun, corner_disparity_px, detect_still, imu_still
+    from dbvio_runtime.zero_velocity import (TRACK_WIDTH_PX, StillRun, corner_disparity_px, detect_still, imu_still,
+                                             track_image)
     from dbvio_train.data.synthetic import make_sequence
 
     odo = Odometer.from_dir(model_dir, options=OdometerOptions(threads=threads))
@@ -87,7 +90,9 @@ def measure(model_dir: Path, steps: int, threads: int | None) -> dict:
     P = np.eye(6) * 1e-4
     # the detector's worst case: IMU rows at rest (so both image tests run on the moving frames)
     rest = np.column_stack([rows[:, 0], np.zeros((len(rows), 3)), np.tile([0.0, 0.0, GRAVITY_M_S2], (len(rows), 1))])
-    long_run = StillRun(preprocess_rgb(frames[i - 2], h, w), opts.zupt_anchor_min_frames)
+    # inside a run, as the stream carries it: the anchor's and the previous frame's track images
+    long_run = StillRun(track_image(preprocess_rgb(frames[i - 2], h, w)), opts.zupt_anchor_min_frames,
+                        track_image(prev_rgb))
     assert imu_still(rest, opts) and not detect_still(rest, prev_rgb, rgb, StillRun(), opts)[0], \
         "the worst case needs a rest IMU and frames that fail the one-frame test"
     pieces = {

@@ -35,6 +35,7 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.zupt_tuning import _pool, score_flags, score_line  # noqa: E402
+from dbvio_runtime.zero_velocity import tracks_disparity_px  # noqa: E402
 
 
 def _fit_displacement(p: np.ndarray, q: np.ndarray, model: str) -> np.ndarray:
@@ -61,9 +62,9 @@ def statistic(tracks: tuple[np.ndarray, np.ndarray] | None, kind: str) -> float:
     """The image statistic ``kind`` (px) of corner tracks (inf: too few corners tracked)."""
     if tracks is None:
         return np.inf
+    if kind == "p90":  # the runtime's own statistic
+        return tracks_disparity_px(tracks, 90.0)
     p, q = (t.astype(np.float64) for t in tracks)
-    if kind == "p90":
-        return float(np.percentile(np.linalg.norm(q - p, axis=1), 90))
     if kind == "mean":
         return float(np.linalg.norm((q - p).mean(axis=0)))
     return float(np.percentile(_fit_displacement(p, q, kind), 90))

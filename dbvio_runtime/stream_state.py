@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from .errors import StateError
 from .manifest import Manifest
-from .zero_velocity import StillRun
+from .zero_velocity import TRACK_WIDTH_PX, StillRun, track_height_px
 
 __all__ = ["FrozenDict", "OdometerState", "checked_state", "frozen_array", "initial_state", "sealed"]
 
@@ -78,7 +78,7 @@ class OdometerState:
     pose: NDArray[np.float64]  #: 4x4 T_world_cam of the last frame
     pose_covariance: NDArray[np.float64] | None = None  #: 6x6, propagated since the stream started
     recent_intervals: tuple[float, ...] = field(default=())  #: the last frame intervals (FRAME_DROPPED)
-    still_run: StillRun = field(default=StillRun())  #: the zero-velocity image test's long baseline
+    still_run: StillRun = field(default=StillRun())  #: what the zero-velocity image test carries
 
     def replace(self, **changes: Any) -> OdometerState:
         return dataclasses.replace(self, **changes)
@@ -115,9 +115,10 @@ def checked_state(s: object, manifest: Manifest, model_id: str) -> OdometerState
             or (s.pose_covariance is not None and np.shape(s.pose_covariance) != (6, 6)):
         raise StateError("state snapshot is malformed")
     run = s.still_run
+    track = (track_height_px(h, w), min(w, TRACK_WIDTH_PX))
     if not isinstance(run, StillRun) or isinstance(run.frames, bool) or not isinstance(run.frames, int) \
-            or run.frames < 0 or (run.anchor_rgb is not None and np.shape(run.anchor_rgb) != (3, h, w)):
-        raise StateError("state snapshot's zero-velocity run is malformed")
+            or run.frames < 0 or any(a is not None and np.shape(a) != track for a in (run.anchor, run.last)):
+        raise StateError(f"state snapshot's zero-velocity run is malformed (its track images must be {track})")
     opt = lambda a, dt: None if a is None else frozen_array(a, dt)  # noqa: E731
     return s.replace(
         prev_rgb=opt(s.prev_rgb, np.float32), prev_depth=opt(s.prev_depth, np.float32),
@@ -127,5 +128,5 @@ def checked_state(s: object, manifest: Manifest, model_id: str) -> OdometerState
         pose_covariance=frozen_array(np.zeros((6, 6)) if s.pose_covariance is None else s.pose_covariance,
                                      np.float64),
         recent_intervals=tuple(float(v) for v in s.recent_intervals),
-        still_run=StillRun(opt(run.anchor_rgb, np.float32), run.frames),
+        still_run=StillRun(opt(run.anchor, np.uint8), run.frames, opt(run.last, np.uint8)),
     )

@@ -69,8 +69,8 @@ from .imu import GRAVITY_M_S2
 if TYPE_CHECKING:
     from .options import OdometerOptions
 
-__all__ = ["TRACK_WIDTH_PX", "StillRun", "corner_disparity_px", "corner_tracks", "detect_still", "imu_still",
-           "imu_statistics", "is_still"]
+__all__ = ["TRACK_WIDTH_PX", "StillRun", "corner_disparity_px", "corner_tracks", "detect_still", "image_tracks",
+           "imu_still", "imu_statistics", "is_still", "track_height_px", "track_image", "tracks_disparity_px"]
 
 #: corners tracked for the image test, and the fewest that must track for it to say "still"
 _MAX_CORNERS = 64
@@ -100,32 +100,33 @@ def imu_still(rows: NDArray[np.float64], opts: OdometerOptions) -> bool:
     return gyro < opts.zupt_max_gyro_rad_s and acc_dev < opts.zupt_max_acc_deviation_m_s2
 
 
-def _grey_u8(rgb: NDArray[np.float32], track_width_px: int | None = TRACK_WIDTH_PX) -> NDArray[np.uint8]:
-    """A pre-processed frame ``(3, h, w) = x/255 - 0.5`` as the 8-bit grey image OpenCV tracks on,
-    shrunk (area-averaged, aspect kept) to ``track_width_px`` when wider (None: as it is)."""
+def track_image(rgb: NDArray[np.float32], track_width_px: int | None = TRACK_WIDTH_PX) -> NDArray[np.uint8]:
+    """A pre-processed frame ``(3, h, w) = x/255 - 0.5`` as the 8-bit grey image the image tests track
+    on, shrunk (area-averaged, aspect kept) to ``track_width_px`` when wider (None: as it is)."""
     _, h, w = rgb.shape
     if track_width_px is not None and w > track_width_px:
         import cv2
 
         # shrink each channel, then average (the same grey as the other order: both are linear),
         # so the average runs on the small images
-        size = (track_width_px, max(1, round(h * track_width_px / w)))
+        size = (track_width_px, track_height_px(h, w, track_width_px))
         grey = sum(cv2.resize(c, size, interpolation=cv2.INTER_AREA) for c in rgb) / np.float32(rgb.shape[0])
     else:
         grey = rgb.mean(axis=0)
     return np.clip((grey + 0.5) * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
-def corner_tracks(prev_rgb: NDArray[np.float32], rgb: NDArray[np.float32],
-                  track_width_px: int | None = TRACK_WIDTH_PX
-                  ) -> tuple[NDArray[np.float32], NDArray[np.float32]] | None:
-    """Corners of ``prev_rgb`` and where pyramidal Lucas-Kanade finds them in ``rgb``: two ``(n, 2)``
-    arrays (x, y px at the tracking width, :data:`TRACK_WIDTH_PX`) of the tracked ones.  Both are
-    pre-processed frames ``(3, h, w)``.  None when fewer than 8 corners track (a textureless or
-    changed view: the image cannot confirm standing still)."""
+def track_height_px(h: int, w: int, track_width_px: int | None = TRACK_WIDTH_PX) -> int:
+    """The height of :func:`track_image` for an ``h x w`` frame."""
+    return h if track_width_px is None or w <= track_width_px else max(1, round(h * track_width_px / w))
+
+
+def image_tracks(a: NDArray[np.uint8], b: NDArray[np.uint8]) -> tuple[NDArray[np.float32], NDArray[np.float32]] | None:
+    """Corners of the track image ``a`` and where pyramidal Lucas-Kanade finds them in ``b``: two
+    ``(n, 2)`` arrays (x, y px) of the tracked ones; None when fewer than 8 corners track (a
+    textureless or changed view: the image cannot confirm standing still)."""
     import cv2
 
-    a, b = _grey_u8(prev_rgb, track_width_px), _grey_u8(rgb, track_width_px)
     pts = cv2.goodFeaturesToTrack(a, maxCorners=_MAX_CORNERS, qualityLevel=0.01, minDistance=3)
     if pts is None or len(pts) < _MIN_TRACKED:
         return None
@@ -136,14 +137,27 @@ def corner_tracks(prev_rgb: NDArray[np.float32], rgb: NDArray[np.float32],
     return pts.reshape(-1, 2)[ok], nxt.reshape(-1, 2)[ok]
 
 
+def tracks_disparity_px(tracks: tuple[NDArray[np.float32], NDArray[np.float32]] | None,
+                        percentile: float = 90.0) -> float | None:
+    """The ``percentile`` of the tracks' displacement (px; None when there are too few tracks)."""
+    if tracks is None:
+        return None
+    return float(np.percentile(np.linalg.norm(tracks[1] - tracks[0], axis=1), percentile))
+
+
+def corner_tracks(prev_rgb: NDArray[np.float32], rgb: NDArray[np.float32],
+                  track_width_px: int | None = TRACK_WIDTH_PX
+                  ) -> tuple[NDArray[np.float32], NDArray[np.float32]] | None:
+    """:func:`image_tracks` between two pre-processed frames ``(3, h, w)`` (px at the tracking
+    width, :data:`TRACK_WIDTH_PX`)."""
+    return image_tracks(track_image(prev_rgb, track_width_px), track_image(rgb, track_width_px))
+
+
 def corner_disparity_px(prev_rgb: NDArray[np.float32], rgb: NDArray[np.float32],
                         percentile: float = 90.0, track_width_px: int | None = TRACK_WIDTH_PX) -> float | None:
     """The ``percentile`` of the displacement (px at the tracking width) of corners tracked from
     ``prev_rgb`` to ``rgb`` (:func:`corner_tracks`; None when it finds too few)."""
-    tracks = corner_tracks(prev_rgb, rgb, track_width_px)
-    if tracks is None:
-        return None
-    return float(np.percentile(np.linalg.norm(tracks[1] - tracks[0], axis=1), percentile))
+    return tracks_disparity_px(corner_tracks(prev_rgb, rgb, track_width_px), percentile)
 
 
 def is_still(rows: NDArray[np.float64], prev_rgb: NDArray[np.float32] | None, rgb: NDArray[np.float32],
@@ -155,30 +169,44 @@ def is_still(rows: NDArray[np.float64], prev_rgb: NDArray[np.float32] | None, rg
 
 @dataclass(frozen=True)
 class StillRun:
-    """The image test's long baseline, carried by the stream: the frame it starts at and its length.
+    """What the image test carries from a step to the next: the long baseline's first frame, its
+    length, and the last frame's track image.
 
-    ``anchor_rgb`` is a pre-processed frame ``(3, h, w)`` (read-only, as the stream state's arrays)
-    or None outside a run of frame intervals the IMU agrees with rest; ``frames`` counts the frame
-    intervals from it to the last accepted frame.
+    ``anchor`` is the :func:`track_image` of the frame the long baseline starts at, or None outside a
+    run of frame intervals the IMU agrees with rest; ``frames`` counts the frame intervals from it to
+    the last accepted frame.  ``last`` is the track image of that last frame (the next step's previous
+    frame), so that a frame is converted once, not once per test and again as the previous frame;
+    None where the step did not convert it (the IMU test failed).  Both are read-only uint8 arrays
+    (``TRACK_WIDTH_PX`` wide: a few kB, where the frames they stand for are MB at 256 x 512).
     """
 
-    anchor_rgb: NDArray[np.float32] | None = None
+    anchor: NDArray[np.uint8] | None = None
     frames: int = 0
+    last: NDArray[np.uint8] | None = None
 
 
 def detect_still(rows: NDArray[np.float64], prev_rgb: NDArray[np.float32] | None, rgb: NDArray[np.float32],
                  run: StillRun, opts: OdometerOptions) -> tuple[bool, StillRun]:
     """Whether the frame interval is a zero-velocity one (the module docstring's tests), and the run
-    the next interval continues.  Pure: ``run`` is not changed, so a refused step leaves it as it was."""
+    the next interval continues.  Pure: ``run`` is not changed, so a refused step leaves it as it was.
+    ``run.last`` must be the track image of ``prev_rgb`` when it is set (as the stream state keeps it)."""
     if not opts.zero_velocity or prev_rgb is None or not imu_still(rows, opts):
         return False, StillRun()
-    run = StillRun(prev_rgb if run.anchor_rgb is None else run.anchor_rgb, run.frames + 1)
-    d = corner_disparity_px(prev_rgb, rgb)
+    prev = _read_only(track_image(prev_rgb)) if run.last is None else run.last
+    cur = _read_only(track_image(rgb))
+    anchor = prev if run.anchor is None else run.anchor
+    run = StillRun(anchor, run.frames + 1, cur)
+    d = tracks_disparity_px(image_tracks(prev, cur))
     if d is not None and d < opts.zupt_max_disparity_px:
         return True, run
     if not opts.zupt_anchor_min_frames or run.frames < opts.zupt_anchor_min_frames:
         return False, run
-    d = corner_disparity_px(run.anchor_rgb, rgb)
+    d = tracks_disparity_px(image_tracks(anchor, cur))
     if d is not None and d < opts.zupt_max_anchor_disparity_px:
         return True, run
-    return False, StillRun(prev_rgb, 1)  # moved over the long baseline: it restarts
+    return False, StillRun(prev, 1, cur)  # moved over the long baseline: it restarts
+
+
+def _read_only(a: NDArray) -> NDArray:
+    a.flags.writeable = False
+    return a

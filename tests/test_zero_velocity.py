@@ -11,7 +11,8 @@ import pytest
 
 from dbvio_runtime import InputError, OdometerOptions, StepStatus
 from dbvio_runtime.imu import GRAVITY_M_S2
-from dbvio_runtime.zero_velocity import StillRun, corner_disparity_px, detect_still, imu_statistics, imu_still, is_still
+from dbvio_runtime.zero_velocity import (StillRun, corner_disparity_px, detect_still, imu_statistics, imu_still, is_still,
+                                         track_image)
 
 OPTS = OdometerOptions()
 
@@ -142,9 +143,32 @@ def test_the_long_baseline_catches_a_jittering_sensor_at_rest():
     assert not any(is_still(_imu(noise=0.005), a, b, OPTS) for a, b in zip(frames, frames[1:]))
     flags, runs = _detect_run(frames)
     assert flags == [False] * (N_ANCHOR - 1) + [True] * 5
-    assert [r.frames for r in runs] == list(range(1, N_ANCHOR + 5)) and all(r.anchor_rgb is frames[0] for r in runs)
+    assert [r.frames for r in runs] == list(range(1, N_ANCHOR + 5))
+    assert all(np.array_equal(r.anchor, track_image(frames[0])) for r in runs)
+    assert all(np.array_equal(r.last, track_image(f)) for r, f in zip(runs, frames[1:]))
     # off: the one-frame test alone
     assert not any(_detect_run(frames, OdometerOptions(zupt_anchor_min_frames=0))[0])
+
+
+def test_each_frame_is_converted_once_and_the_cache_changes_nothing(monkeypatch):
+    """Along a still run (one-frame and long tests both running), ``detect_still`` converts each frame
+    to its track image once -- the previous frame's comes from the run, the anchor's too -- and flags
+    exactly what it flags when the run carries no cached image (every image recomputed)."""
+    import dbvio_runtime.zero_velocity as zv
+
+    img = _texture()
+    frames = [_shifted(img, 0.15 * (-1) ** i) for i in range(N_ANCHOR + 5)]
+    calls = []
+    real = zv.track_image
+    monkeypatch.setattr(zv, "track_image", lambda rgb, *a: calls.append(1) or real(rgb, *a))
+    flags, runs = _detect_run(frames)
+    assert len(calls) == len(frames)  # the first frame as the previous one, then each current frame once
+    uncached, run = [], StillRun()
+    for prev, cur in zip(frames, frames[1:]):
+        still, run = detect_still(_imu(noise=0.005), prev, cur, StillRun(run.anchor, run.frames), OPTS)
+        uncached.append(still)
+    assert uncached == flags and any(flags) and not all(flags)
+    assert all(not r.last.flags.writeable and not r.anchor.flags.writeable for r in runs)
 
 
 def test_the_long_baseline_does_not_zero_slow_constant_motion():
@@ -157,7 +181,7 @@ def test_the_long_baseline_does_not_zero_slow_constant_motion():
     assert not any(flags)
     assert [r.frames for r in runs] == list(range(1, N_ANCHOR)) * 3
     # restarted at the previous frame of the failed interval
-    assert runs[N_ANCHOR - 1].anchor_rgb is frames[N_ANCHOR - 1]
+    assert np.array_equal(runs[N_ANCHOR - 1].anchor, track_image(frames[N_ANCHOR - 1]))
 
 
 def test_the_statistic_experiment_replays_the_shipped_detector():
@@ -186,9 +210,10 @@ def test_the_statistic_experiment_replays_the_shipped_detector():
 def test_a_moving_imu_ends_the_run():
     img = _texture()
     frame = img[:, :, :128]
-    still, run = detect_still(_imu(noise=0.005), frame, frame.copy(), StillRun(frame, 7), OPTS)
-    assert still and run.frames == 8 and run.anchor_rgb is frame
-    still, run = detect_still(_imu(gyro=(0.0, 0.2, 0.0)), frame, frame.copy(), StillRun(frame, 7), OPTS)
+    anchor = track_image(frame)
+    still, run = detect_still(_imu(noise=0.005), frame, frame.copy(), StillRun(anchor, 7), OPTS)
+    assert still and run.frames == 8 and run.anchor is anchor
+    still, run = detect_still(_imu(gyro=(0.0, 0.2, 0.0)), frame, frame.copy(), StillRun(anchor, 7), OPTS)
     assert not still and run == StillRun()
 
 
@@ -295,7 +320,7 @@ def test_odometer_holds_a_jittering_sensor_still_and_its_snapshot_carries_the_ru
     for i in range(cut):
         odo.step(frames[i], blocks[i], timestamp=float(times[i]), depth=depth)
     snap = odo.state()
-    assert snap.still_run.frames == cut - 1 and snap.still_run.anchor_rgb is not None
+    assert snap.still_run.frames == cut - 1 and snap.still_run.anchor is not None
     other = Odometer.from_dir(full[1], options=OdometerOptions(threads=1))
     other.load_state(snap)
     rest = [other.step(frames[i], blocks[i], timestamp=float(times[i]), depth=depth) for i in range(cut, len(frames))]
@@ -308,3 +333,5 @@ def test_odometer_holds_a_jittering_sensor_still_and_its_snapshot_carries_the_ru
         odo.load_state(dataclasses.replace(snap, still_run=StillRun(np.zeros((3, 8, 8), np.float32), 2)))
     with pytest.raises(StateError, match="zero-velocity run"):
         odo.load_state(dataclasses.replace(snap, still_run=StillRun(None, -1)))
+    with pytest.raises(StateError, match="zero-velocity run"):
+        odo.load_state(dataclasses.replace(snap, still_run=StillRun(None, 2, np.zeros((8, 8), np.uint8))))
