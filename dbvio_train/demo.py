@@ -560,6 +560,9 @@ def _report(out: Path, plan: DemoPlan, results: dict, table: str, plots: dict[st
                     f"imaging {w['imaging']}, depth {w['depth']}, IMU unit "
                     f"{(w['imu_errors'] or {}).get('model', 'none')}; motion {w['motion']}); dataset digest "
                     f"`{w['dataset_digest'][:16]}`.", ""]
+    if results.get("init_frontend"):
+        lines[5:5] = [f"Stage 1 started from the trained front-end of `{results['init_frontend']['path']}` "
+                      f"(sha256 `{results['init_frontend']['sha256'][:16]}`), not from random weights.", ""]
     budget = results.get("training_budget")
     if budget:
         refits = "".join(f" Before stage `{r['stage']}` ({r['elapsed_s']:.0f} s spent, {r['left_s']:.0f} s left, "
@@ -603,10 +606,33 @@ def _report(out: Path, plan: DemoPlan, results: dict, table: str, plots: dict[st
     (out / "report.md").write_text("\n".join(lines))
 
 
+def frontend_checkpoint(path: str | Path, config_path: Path) -> dict[str, str]:
+    """The checkpoint ``run_demo(init_frontend=path)`` starts stage 1 from, checked now (minutes before
+    training would load it): a file, or a demo's output folder (its stage-1 checkpoint).  Its
+    front-end must fit the model of ``config_path``; returns ``{"path", "sha256"}``."""
+    from dbvio_runtime.manifest import sha256_file
+    from dbvio_train.model import DBVIO
+    from dbvio_train.train.checkpoint import CheckpointError, load_frontend
+    from dbvio_train.train.config import load_config
+
+    p = Path(path)
+    if p.is_dir():
+        p = p / "train" / "checkpoints" / "stage_frontend.pt"
+    if not p.is_file():
+        raise ConfigError("init_frontend: no checkpoint file there (a demo folder must hold "
+                          "train/checkpoints/stage_frontend.pt)", p)
+    model = DBVIO(load_config(config_path).model_config())
+    try:
+        load_frontend(model, p)
+    except CheckpointError as e:
+        raise ConfigError(f"init_frontend: its front-end does not fit the {config_path.name} model: {e}", p) from None
+    return {"path": str(p.resolve()), "sha256": sha256_file(p)}
+
+
 def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool = True,
              argv: list[str] | None = None, budget_s: float | None = -1.0,
              depth_source: str = "rendered", preset: str = "car", world: str = "default",
-             wide_without: tuple[str, ...] = ()) -> dict[str, Any]:
+             wide_without: tuple[str, ...] = (), init_frontend: str | Path | None = None) -> dict[str, Any]:
     """Run the whole demo into ``out``; returns the content of ``results.json``.
 
     ``preset``: ``"car"`` (KITTI-like, the default) or ``"mav"`` (EuRoC-like, see the module docstring).
@@ -621,6 +647,11 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     monocular-like depth, and an out-of-distribution held-out set in results.json ``ood``);
     ``wide_without``: wide-world components left at the default world's setting
     (:data:`dbvio_train.demo_world.WIDE_COMPONENTS`), to find which one a failure comes from.
+
+    ``init_frontend``: stage 1 starts from this checkpoint's trained front-end (a checkpoint file, or
+    an earlier demo's output folder: its ``train/checkpoints/stage_frontend.pt``); checked against
+    the plan's model before any data is rendered.  The wide world's curriculum: a default-world
+    demo first, then ``--world wide`` from its front-end (:mod:`dbvio_train.demo_world`).
     """
     import torch
 
@@ -670,6 +701,7 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
         from dataclasses import replace
 
         plan = replace(plan, reserve_s=plan.reserve_s + plan.static_reserve_s)
+    init = None if init_frontend is None else frontend_checkpoint(init_frontend, REPO_CONFIGS / plan.config)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
@@ -691,6 +723,10 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     # 2. training (staged)
     t = time.perf_counter()
     cfg = load_config(REPO_CONFIGS / plan.config)
+    if init is not None:
+        from dataclasses import replace
+
+        cfg = replace(cfg, init_frontend=str(init["path"]))
     budget = guard = None
     if plan.budget_s is not None:
         from dbvio_train.train.budget import BudgetGuard, fit_to_budget
@@ -808,7 +844,7 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
                                "steps_per_stage": _steps_run(cfg, guard.cuts if guard is not None else []),
                                "environment": _environment(), "preset": plan.preset,
                                "imu_units": {s.name: s.imu_errors for s in test_seqs},
-                               "static": _static_results(static), "world": world_info,
+                               "static": _static_results(static), "world": world_info, "init_frontend": init,
                                "per_step": _per_step_results(held_gt, held_est)}
     for m, per in scores.items():
         results[m] = method_entry(per)

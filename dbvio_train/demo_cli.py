@@ -41,11 +41,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--peers", action="store_true",
                     help="afterwards, add the VS-VIO and Open3D RGB-D rows on the same held-out sequences "
                          "(dbvio_train.demo_peers; Open3D needs the study extra)")
+    ap.add_argument("--init-frontend", default=None, metavar="CKPT_OR_DEMO_DIR",
+                    help="start stage 1 from this checkpoint's trained front-end (or an earlier demo folder's "
+                         "train/checkpoints/stage_frontend.pt): e.g. --world wide from a default-world demo, the "
+                         "curriculum that makes the wide world train")
     args = ap.parse_args(argv)
     budget = None if args.budget_s == 0 else args.budget_s
     demo.run_demo(args.out, quick=args.quick, seed=args.seed, progress=not args.quiet, argv=argv, budget_s=budget,
                   depth_source=args.depth_source, preset=args.preset, world=args.world,
-                  wide_without=tuple(args.wide_without))
+                  wide_without=tuple(args.wide_without), init_frontend=args.init_frontend)
     if args.peers:
         run_peers(args.out, quick=args.quick, seed=args.seed, preset=args.preset,
                   depth_source=args.depth_source, progress=not args.quiet)

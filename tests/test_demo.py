@@ -227,13 +227,57 @@ def test_mixed_world_keeps_every_second_training_sequences_images_clean():
     assert world_settings("wide", wide)["clean_image_train_sequences"] == 0
 
 
+def _quick_frontend_checkpoint(path, config="demo_quick.toml"):
+    """A checkpoint of a fresh model of ``config`` (what ``--init-frontend`` reads), and its sha256."""
+    from dbvio_runtime.manifest import sha256_file
+    from dbvio_train.demo import REPO_CONFIGS
+    from dbvio_train.model import DBVIO
+    from dbvio_train.train.checkpoint import save_checkpoint
+    from dbvio_train.train.config import load_config
+
+    model = DBVIO(load_config(REPO_CONFIGS / config).model_config())
+    save_checkpoint({"model": model.state_dict(), "model_config": model.cfg.to_dict()}, path)
+    return sha256_file(path)
+
+
+def test_init_frontend_is_checked_before_any_data(tmp_path):
+    """A missing checkpoint, a demo folder without a stage-1 checkpoint, or a front-end of another
+    model: a ConfigError before the output folder is even made."""
+    from dbvio_train.demo import REPO_CONFIGS, frontend_checkpoint, run_demo
+    from dbvio_train.errors import ConfigError
+
+    out = tmp_path / "never"
+    with pytest.raises(ConfigError, match="no checkpoint file"):
+        run_demo(out, quick=True, progress=False, init_frontend=tmp_path / "missing.pt")
+    with pytest.raises(ConfigError, match="stage_frontend.pt"):
+        run_demo(out, quick=True, progress=False, init_frontend=tmp_path)
+    other = tmp_path / "paper.pt"
+    _quick_frontend_checkpoint(other, "demo.toml")  # the full demo's model: other encoder widths
+    with pytest.raises(ConfigError, match="does not fit the demo_quick.toml model"):
+        run_demo(out, quick=True, progress=False, init_frontend=other)
+    assert not out.exists()
+    demo_dir = tmp_path / "earlier_demo"
+    sha = _quick_frontend_checkpoint(demo_dir / "train" / "checkpoints" / "stage_frontend.pt")
+    got = frontend_checkpoint(demo_dir, REPO_CONFIGS / "demo_quick.toml")
+    assert got == {"path": str((demo_dir / "train" / "checkpoints" / "stage_frontend.pt").resolve()), "sha256": sha}
+
+
 @pytest.mark.slow
 def test_quick_wide_demo_end_to_end(tmp_path):
+    """The wide world, with stage 1 started from another run's front-end (the curriculum)."""
     from dbvio_train.demo_cli import main
+    from dbvio_train.train.checkpoint import load_checkpoint_dict
 
     out = tmp_path / "demo_wide"
-    assert main(["--out", str(out), "--quick", "--quiet", "--world", "wide", "--budget-s", "3600"]) == 0
+    sha = _quick_frontend_checkpoint(tmp_path / "fe.pt")
+    assert main(["--out", str(out), "--quick", "--quiet", "--world", "wide", "--budget-s", "3600",
+                 "--init-frontend", str(tmp_path / "fe.pt")]) == 0
     results = json.loads((out / "results.json").read_text())
+    assert results["init_frontend"]["sha256"] == sha
+    meta = load_checkpoint_dict(out / "train" / "checkpoints" / "stage_frontend.pt")["meta"]
+    assert meta["init_frontend"]["sha256"] == sha and meta["init_frontend"]["modules"]
+    assert f"Stage 1 started from the trained front-end of `{(tmp_path / 'fe.pt').resolve()}`" in \
+        (out / "report.md").read_text()
     w = results["world"]
     assert w["name"] == "wide" and w["imaging"] == "train" and w["depth"].startswith("mono")
     assert w["imu_errors"]["model"] == "OXTS RT3003" and w["appearance"]["natural_prob"] > 0
