@@ -32,6 +32,12 @@ wide world's.
 wide world at their default-world setting (:data:`WIDE_COMPONENTS`), so that a failure of the wide
 world can be traced to the component that causes it, one training run per component.
 
+From random weights the wide world does not train (every configured step: 35.7 % t_rel on its
+held-out set, step lengths uncorrelated with the true ones), though either its appearance or its
+imaging chain alone does.  Started from a default-world demo's trained front-end
+(``dbvio-demo --world wide --init-frontend DEMO_DIR``, a curriculum from clean to wide) it scores
+7.9 % there and 6.2 % on the default world's held-out set (README, "A curriculum").
+
 Beside the in-distribution held-out set, ``wide`` renders an out-of-distribution one
 (:func:`ood_specs`): held-out trajectories again, with the ``"ood"`` imaging family, whose
 ranges no training sequence was drawn from; the report's transfer gap is OOD minus
