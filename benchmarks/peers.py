@@ -59,7 +59,10 @@ def _summary(s: dict[str, Any]) -> dict[str, Any]:
     return {k: s[k] for k in ("t_rel_pct", "r_rel_deg_per_km", "ate_rmse_m", "ate_se3_rmse_m", "num_segments", "failed")}
 
 
-def run(quick: bool, out: Path, resolutions: list[tuple[int, int]], preset: str = "car") -> dict[str, Any]:
+def run(quick: bool, out: Path, resolutions: list[tuple[int, int]], preset: str = "car",
+        skip: tuple[str, ...] = ()) -> dict[str, Any]:
+    """``skip``: visual peers (``rgbd_pnp``, ``open3d_rgbd``) left out, recorded as skipped (one that
+    diverges at a resolution costs the most time there); ``gtsam_vio`` builds on the other."""
     from dbvio_train.demo import _environment
     from dbvio_train.peers import PeerUnavailableError, TuningCase, peer_inputs_from_sequence, run_peer, tune_peer
     from dbvio_train.peers import score_trajectory
@@ -69,7 +72,7 @@ def run(quick: bool, out: Path, resolutions: list[tuple[int, int]], preset: str 
     tune_lengths = (10.0, 20.0, 40.0) if quick else _TUNING[preset][1]
     lengths = (20.0, 40.0, 60.0) if quick else plan.lengths_m
     res: dict[str, Any] = {"commit": git_commit() or "", "environment": _environment(), "quick": quick,
-                           "preset": preset,
+                           "preset": preset, "skipped": sorted(skip),
                            "tuning_sequences": [f"train_{k['preset']}_s{k['seed']}" for k in tune_specs],
                            "tuning_lengths_m": tune_lengths, "lengths_m": list(lengths), "resolutions": {}}
     t_all = time.perf_counter()
@@ -83,6 +86,9 @@ def run(quick: bool, out: Path, resolutions: list[tuple[int, int]], preset: str 
             cases.append(TuningCase(peer_inputs_from_sequence(s), s.T_world_cam))
         tuned: dict[str, dict] = {}
         for peer in ("rgbd_pnp", "open3d_rgbd"):
+            if peer in skip:
+                r["tuning"][peer] = {"skipped": "left out by --skip"}
+                continue
             try:
                 tr = tune_peer(peer, cases, tune_lengths, progress=lambda m: print(f"[{key}] {m}", flush=True))
             except PeerUnavailableError as e:
@@ -179,9 +185,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
     ap.add_argument("--resolutions", default="64x128,256x512")
     ap.add_argument("--preset", choices=tuple(_TUNING), default="car")
+    ap.add_argument("--skip", nargs="+", default=[], choices=("rgbd_pnp", "open3d_rgbd"),
+                    help="leave these visual peers out (recorded as skipped); at least one must stay")
     a = ap.parse_args(argv)
+    if len(set(a.skip)) == 2:
+        ap.error("--skip: gtsam_vio needs one visual peer")
     resolutions = [tuple(int(v) for v in r.split("x")) for r in a.resolutions.split(",")]
-    res = run(a.quick, a.out, resolutions, a.preset)
+    res = run(a.quick, a.out, resolutions, a.preset, tuple(a.skip))
     stem = ("peers-demo-heldout" if a.preset == "car" else f"peers-demo-{a.preset}-heldout") + ("-quick" if a.quick else "")
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / f"{stem}.json").write_text(json.dumps(res, indent=1, default=str))
