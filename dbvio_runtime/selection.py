@@ -7,8 +7,7 @@ the thread count (``benchmarks/conv_gemm.py``, ``benchmarks/openvino_graphs.py``
 their CPUs in ``benchmarks/results/``).  So for the graphs that carry the step's FLOPs (:data:`~dbvio_runtime.schedule.CONV_GRAPHS`)
 the odometer builds every candidate -- (backend, variant) pairs the options allow and the
 machine has -- times each with the thread count it will run at, keeps the fastest and drops
-the rest (an OpenVINO candidate only when it beats onnxruntime by :data:`OPENVINO_MIN_SPEEDUP`:
-what it costs the process, the trial of one graph does not see).  The small graphs (inertial encoders, decoder branches) are latency-bound and stay on
+the rest.  The small graphs (inertial encoders, decoder branches) are latency-bound and stay on
 onnxruntime's default file.
 
 The decision is cached beside the optimised graphs (``<cache>/choices/choice-<graph>-<key>.json``),
@@ -39,13 +38,6 @@ from .schedule import CONV_GRAPHS
 
 #: timed runs per candidate (after two warm-up runs); the median decides
 TRIAL_RUNS = 5
-#: an OpenVINO candidate wins only when its trial time beats the best onnxruntime one by this factor.
-#: Why: OpenVINO in the process costs ~50 MB of libraries and plugin and a second thread pool beside
-#: onnxruntime's, and a trial of one graph alone does not see that.  On the small demo model (encoders
-#: of ~0.4 ms) the trial picked OpenVINO by 4-6 % and the whole step then ran 1.08x and 1.13x the
-#: all-onnxruntime one (two runs of ``benchmarks/run.py``, AVX-512 VNNI / no AMX); on the paper model
-#: OpenVINO's encoders win by 23-30 % and the step by as much.
-OPENVINO_MIN_SPEEDUP = 1.10
 
 
 @dataclass(frozen=True)
@@ -151,8 +143,7 @@ def _versions() -> dict[str, str]:
 
 def choice_key(spec: GraphSpec, cands: Sequence[Candidate], threads: int | None) -> str:
     doc = {"graph": spec.name, "sha256": spec.sha256, "variants": [v.to_dict() for v in spec.variants],
-           "candidates": [c.label for c in cands], "threads": threads, "cpu": cpu_signature(), **_versions(),
-           "openvino_min_speedup": OPENVINO_MIN_SPEEDUP}
+           "candidates": [c.label for c in cands], "threads": threads, "cpu": cpu_signature(), **_versions()}
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
 
@@ -210,7 +201,7 @@ def open_chosen(manifest: Manifest, spec: GraphSpec, threads: int | None, opts: 
     from .openvino_backend import OpenVinoNotInstalledError, OpenVinoUnsupportedGraphError
 
     feeds = trial_inputs(spec)
-    timed: dict[Candidate, float] = {}
+    best: tuple[float, Candidate] | None = None
     last: tuple[Candidate, Any] | None = None  # the session of the last candidate timed, kept if it wins
     timings: dict[str, float] = {}
     skipped: dict[str, str] = {}
@@ -225,40 +216,27 @@ def open_chosen(manifest: Manifest, spec: GraphSpec, threads: int | None, opts: 
         timings[cand.label] = ms
         if cand.backend == "onnxruntime" and opts.memory_arena != "off":
             session.run_and_shrink_arena(feeds)  # its activations leave the (shared) arena with it
-        timed[cand] = ms
+        if best is None or ms < best[0]:
+            best = (ms, cand)
         last = (cand, session)
         del session
-    if not timed:
+    if best is None:
         raise ManifestError(f"graph {spec.name!r}: no candidate could run it ({skipped})")
-    best = pick(timed)
-    if last is not None and last[0] == best:
+    if last is not None and last[0] == best[1]:
         chosen_session = last[1]
     else:  # the winner was closed while the others were timed: build it again (first load only)
         last = None
         release_freed_heap()
-        chosen_session = open_candidate(manifest, spec, best, threads, opts)
+        chosen_session = open_candidate(manifest, spec, best[1], threads, opts)
     del last
-    choice = Choice(spec.name, best, timings, skipped, False)
+    choice = Choice(spec.name, best[1], timings, skipped, False)
     if cache is not None:
         try:
-            cache.store(spec, key, best, {"timings_ms": timings, "skipped": skipped, "threads": threads})
+            cache.store(spec, key, best[1], {"timings_ms": timings, "skipped": skipped, "threads": threads})
         except OSError as e:
             warnings.warn(f"dbvio_runtime: cannot record the choice for {spec.name!r} in {str(cache_dir)!r} ({e}); "
                           "it will be measured again at the next load", RuntimeWarning, stacklevel=2)
     return chosen_session, choice
-
-
-def pick(timed: dict[Candidate, float]) -> Candidate:
-    """The candidate to keep among those timed (ms): the fastest onnxruntime one, unless an OpenVINO
-    one beats it by :data:`OPENVINO_MIN_SPEEDUP` (then the fastest OpenVINO one)."""
-    ort = {c: t for c, t in timed.items() if c.backend != "openvino"}
-    ov = {c: t for c, t in timed.items() if c.backend == "openvino"}
-    best_ort = min(ort, key=ort.__getitem__) if ort else None
-    best_ov = min(ov, key=ov.__getitem__) if ov else None
-    if best_ov is None or (best_ort is not None and ov[best_ov] * OPENVINO_MIN_SPEEDUP >= ort[best_ort]):
-        assert best_ort is not None
-        return best_ort
-    return best_ov
 
 
 def release_freed_heap() -> bool:

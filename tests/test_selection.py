@@ -225,29 +225,6 @@ def test_the_trial_releases_every_candidate_but_the_chosen(monkeypatch, winner):
     assert _FakeSession.shrunk == ["onnxruntime", "onnxruntime:qlinearconv"]
 
 
-def test_openvino_must_beat_onnxruntime_by_the_margin():
-    """OpenVINO wins only when faster than the best onnxruntime candidate by OPENVINO_MIN_SPEEDUP: the
-    small demo model's encoders were picked for OpenVINO by 4-6 % and its step then ran 1.08-1.13x slower."""
-    from dbvio_runtime.selection import OPENVINO_MIN_SPEEDUP, pick
-
-    ort, ort_q, ov, ov_q = (Candidate("onnxruntime"), Candidate("onnxruntime", "qlinearconv"),
-                            Candidate("openvino"), Candidate("openvino", "qlinearconv"))
-    assert OPENVINO_MIN_SPEEDUP > 1.0
-    assert pick({ort: 0.462, ov: 0.434}) == ort  # the small rgb_encoder's trial, 6 % apart
-    assert pick({ort: 9.0, ort_q: 7.0, ov: 8.0, ov_q: 6.6}) == ort_q
-    assert pick({ort: 59.8, ort_q: 39.0, ov: 54.8, ov_q: 30.0}) == ov_q  # the paper rgb_encoder's, 23 % apart
-    assert pick({ov: 3.0, ov_q: 2.0}) == ov_q and pick({ort: 2.0, ort_q: 3.0}) == ort
-    edge = 7.0 / OPENVINO_MIN_SPEEDUP
-    assert pick({ort_q: 7.0, ov: edge}) == ort_q and pick({ort_q: 7.0, ov: edge * 0.99}) == ov
-
-
-def test_the_trial_keeps_onnxruntime_inside_the_margin(monkeypatch):
-    ms = {"onnxruntime": 9.0, "onnxruntime:qlinearconv": 7.0, "openvino": 8.0, "openvino:qlinearconv": 6.6}
-    session, choice, opened = _fake_trial(monkeypatch, ms)
-    assert choice.chosen == Candidate("onnxruntime", "qlinearconv") and session.cand == choice.chosen
-    assert choice.timings_ms == ms and opened[-1] == choice.chosen  # built again: it was not the last timed
-
-
 def test_the_trial_shrinks_no_arena_when_there_is_none(monkeypatch):
     ms = {"onnxruntime": 2.0, "onnxruntime:qlinearconv": 1.0}
     session, choice, opened = _fake_trial(monkeypatch, ms, memory_arena="off")
