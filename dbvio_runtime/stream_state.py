@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from .errors import StateError
 from .manifest import Manifest
-from .zero_velocity import TRACK_WIDTH_PX, StillRun, track_height_px
+from .zero_velocity import StillRun, track_shape
 
 __all__ = ["FrozenDict", "OdometerState", "checked_state", "frozen_array", "initial_state", "sealed"]
 
@@ -115,7 +115,7 @@ def checked_state(s: object, manifest: Manifest, model_id: str) -> OdometerState
             or (s.pose_covariance is not None and np.shape(s.pose_covariance) != (6, 6)):
         raise StateError("state snapshot is malformed")
     run = s.still_run
-    track = (track_height_px(h, w), min(w, TRACK_WIDTH_PX))
+    track = track_shape(h, w)
     if not isinstance(run, StillRun) or isinstance(run.frames, bool) or not isinstance(run.frames, int) \
             or run.frames < 0 or any(a is not None and np.shape(a) != track for a in (run.anchor, run.last)):
         raise StateError(f"state snapshot's zero-velocity run is malformed (its track images must be {track})")

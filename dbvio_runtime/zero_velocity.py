@@ -70,7 +70,7 @@ if TYPE_CHECKING:
     from .options import OdometerOptions
 
 __all__ = ["TRACK_WIDTH_PX", "StillRun", "corner_disparity_px", "corner_tracks", "detect_still", "image_tracks",
-           "imu_still", "imu_statistics", "is_still", "track_height_px", "track_image", "tracks_disparity_px"]
+           "imu_still", "imu_statistics", "is_still", "track_shape", "track_image", "tracks_disparity_px"]
 
 #: corners tracked for the image test, and the fewest that must track for it to say "still"
 _MAX_CORNERS = 64
@@ -109,16 +109,18 @@ def track_image(rgb: NDArray[np.float32], track_width_px: int | None = TRACK_WID
 
         # shrink each channel, then average (the same grey as the other order: both are linear),
         # so the average runs on the small images
-        size = (track_width_px, track_height_px(h, w, track_width_px))
-        grey = sum(cv2.resize(c, size, interpolation=cv2.INTER_AREA) for c in rgb) / np.float32(rgb.shape[0])
+        th, tw = track_shape(h, w, track_width_px)
+        grey = sum(cv2.resize(c, (tw, th), interpolation=cv2.INTER_AREA) for c in rgb) / np.float32(rgb.shape[0])
     else:
         grey = rgb.mean(axis=0)
     return np.clip((grey + 0.5) * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
-def track_height_px(h: int, w: int, track_width_px: int | None = TRACK_WIDTH_PX) -> int:
-    """The height of :func:`track_image` for an ``h x w`` frame."""
-    return h if track_width_px is None or w <= track_width_px else max(1, round(h * track_width_px / w))
+def track_shape(h: int, w: int, track_width_px: int | None = TRACK_WIDTH_PX) -> tuple[int, int]:
+    """The ``(height, width)`` of :func:`track_image` for an ``h x w`` frame."""
+    if track_width_px is None or w <= track_width_px:
+        return h, w
+    return max(1, round(h * track_width_px / w)), track_width_px
 
 
 def image_tracks(a: NDArray[np.uint8], b: NDArray[np.uint8]) -> tuple[NDArray[np.float32], NDArray[np.float32]] | None:
