@@ -610,7 +610,6 @@ def frontend_checkpoint(path: str | Path, config_path: Path) -> dict[str, str]:
     """The checkpoint ``run_demo(init_frontend=path)`` starts stage 1 from, checked now (minutes before
     training would load it): a file, or a demo's output folder (its stage-1 checkpoint).  Its
     front-end must fit the model of ``config_path``; returns ``{"path", "sha256"}``."""
-    from dbvio_runtime.manifest import sha256_file
     from dbvio_train.model import DBVIO
     from dbvio_train.train.checkpoint import CheckpointError, load_frontend
     from dbvio_train.train.config import load_config
@@ -623,10 +622,10 @@ def frontend_checkpoint(path: str | Path, config_path: Path) -> dict[str, str]:
                           "train/checkpoints/stage_frontend.pt)", p)
     model = DBVIO(load_config(config_path).model_config())
     try:
-        load_frontend(model, p)
+        loaded = load_frontend(model, p)  # hashes the file too
     except CheckpointError as e:
         raise ConfigError(f"init_frontend: its front-end does not fit the {config_path.name} model: {e}", p) from None
-    return {"path": str(p.resolve()), "sha256": sha256_file(p)}
+    return {"path": str(p.resolve()), "sha256": loaded["sha256"]}
 
 
 def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool = True,
