@@ -11,14 +11,16 @@ platform, as EuRoC has one IMU) plus per-sequence turn-on repeatability and roto
 Both report the standing-still metric (:mod:`dbvio_train.eval.static`).
 
 1. **Data**: synthetic car drives and windows of replayed real KITTI 00 motion (``../shared/data``),
-   rendered RGB + metric depth + EuRoC-grade IMU with a 0.05 m/s^2 accelerometer bias; training
+   rendered RGB + EuRoC-grade IMU with a 0.05 m/s^2 accelerometer bias, and the depth a car rig
+   has: a right camera 0.54 m to the right (KITTI's baseline) and the runtime's SGBM stereo depth
+   (``--depth-source rendered``: the exact rendered depth, the MAV demo's default); training
    and held-out sequences differ in scene (seed) and trajectory (seed / disjoint replay windows).
    The training sequences are speed-randomised -- the i-th car / replay sequence moves at
    0.5x ... 1.3x its generated / recorded speed -- so that the few training scenes cover slow
    and fast driving; held-out sequences keep their speed.  (Without it, the held-out slow drive
    ``car_s1002``, slower than every training drive, came out at t_rel 36 %: the front-end had
    learned the training speeds, not speed.)  The held-out sequences are written in EuRoC layout
-   to ``DIR/data/``.
+   to ``DIR/data/`` (stereo: cam0 and cam1, no depth0, so ``dbvio-run`` computes the depth).
 2. **Training** (``configs/demo.toml``): the paper's staged schedule, shortened -- front-end with
    the single LSTM, then the frozen front-end with the dual LSTMs + AGE, then the "w/o DB"
    ablation: the single LSTM trained as long on the same frozen front-end.
@@ -111,7 +113,8 @@ class DemoPlan:
     train_replay_seconds: float | None = None
     test_replay_seconds: float | None = None
     #: how many held-out sequences (evenly picked) are rendered again with the out-of-distribution
-    #: imaging family (:func:`dbvio_train.demo_world.ood_specs`; both worlds, not with stereo depth)
+    #: imaging family (:func:`dbvio_train.demo_world.ood_specs`; every world and depth source: with
+    #: stereo depth both cameras go through that imaging chain)
     ood_held_out: int = 2
     #: extra ``reserve_s`` for running DB-VIO fp32 on the OOD set after training
     ood_reserve_s: float = 40.0
@@ -230,6 +233,26 @@ def _plan_specs(plan: DemoPlan, seed: int) -> list[tuple[str, dict[str, Any]]]:
         if kw.get("start_s") is not None and split == "train" and kw["start_s"] + recorded_s > REPLAY_SPLIT_S:
             raise ConfigError(f"training replay window {kw} overlaps the held-out part of KITTI 00")
     return specs
+
+
+#: the DGF depth each preset's demo trains and runs on by default: one the device has.  A car rig
+#: (KITTI: two cameras 0.54 m apart) has stereo; the MAV demo keeps exact rendered depth (a depth
+#: sensor without noise) until its translation is learned at all (README, the MAV demo).
+DEFAULT_DEPTH_SOURCE = {"car": "stereo", "mav": "rendered"}
+DEPTH_SOURCES = ("stereo", "rendered")
+
+
+def resolve_depth_source(preset: str, world: str, depth_source: str | None) -> str:
+    """``--depth-source`` (None: the preset's default) for ``world``; the wide worlds bring their own
+    monocular-like depth, so only the default world takes one (:class:`ConfigError` otherwise)."""
+    if depth_source is not None and depth_source not in DEPTH_SOURCES:
+        raise ConfigError(f"depth_source must be one of {DEPTH_SOURCES}, got {depth_source!r}")
+    if world != "default":
+        if depth_source is not None:
+            raise ConfigError(f"--world {world} brings its own depth (monocular-like); --depth-source "
+                              f"{depth_source} is for the default world")
+        return "mono"
+    return DEFAULT_DEPTH_SOURCE.get(preset, "rendered") if depth_source is None else depth_source
 
 
 def _render(plan: DemoPlan, name: str, kw: dict[str, Any], **sequence_kwargs: Any):
@@ -630,14 +653,15 @@ def frontend_checkpoint(path: str | Path, config_path: Path) -> dict[str, str]:
 
 def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool = True,
              argv: list[str] | None = None, budget_s: float | None = -1.0,
-             depth_source: str = "rendered", preset: str = "car", world: str = "default",
+             depth_source: str | None = None, preset: str = "car", world: str = "default",
              wide_without: tuple[str, ...] = (), init_frontend: str | Path | None = None) -> dict[str, Any]:
     """Run the whole demo into ``out``; returns the content of ``results.json``.
 
     ``preset``: ``"car"`` (KITTI-like, the default) or ``"mav"`` (EuRoC-like, see the module docstring).
 
-    ``depth_source``: ``"rendered"`` (exact depth, a depth sensor without noise) or ``"stereo"``
-    (train and run on stereo depth from a rendered right camera, see ``DemoPlan.stereo_baseline_m``).
+    ``depth_source``: ``"stereo"`` (train and run on stereo depth from a rendered right camera, see
+    ``DemoPlan.stereo_baseline_m``) or ``"rendered"`` (exact depth, a depth sensor without noise);
+    None: the preset's :data:`DEFAULT_DEPTH_SOURCE` (the wide worlds bring monocular-like depth).
 
     ``budget_s``: the demo's wall-clock budget (-1: the plan's; None: no budget, train every
     configured step).
@@ -669,8 +693,7 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     if (preset, bool(quick)) not in PLANS:
         raise ConfigError(f"preset must be 'car' or 'mav', got {preset!r}")
     plan = PLANS[(preset, bool(quick))]
-    if depth_source not in ("rendered", "stereo"):
-        raise ConfigError(f"depth_source must be 'rendered' or 'stereo', got {depth_source!r}")
+    depth_source = resolve_depth_source(preset, world, depth_source)
     if depth_source == "stereo":
         from dataclasses import replace
 
@@ -684,14 +707,8 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     wide_without = tuple(sorted(set(wide_without)))
     check_world(world, wide_without)
     if world in ("wide", "mixed"):
-        if depth_source != "rendered":
-            raise ConfigError(f"--world {world} brings its own depth (monocular-like); the imaging chain renders no "
-                             "right camera, so --depth-source stereo is not supported with it")
-        from dataclasses import replace
-
         depth_source = "rendered" if "depth" in wide_without else "mono"
-    # the OOD imaging chain renders no right camera: a stereo demo has no OOD set
-    with_ood = plan.ood_held_out > 0 and plan.stereo_baseline_m is None
+    with_ood = plan.ood_held_out > 0
     if with_ood:
         from dataclasses import replace
 
@@ -753,6 +770,10 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
             "imu_rate_hz": float(train_seqs[0].imu_rate_hz), "checkpoint": str(result.checkpoint_path),
             # virtual camera, frame interval, depth normalisation (what the runtime matches a sequence to)
             **rig_meta(train_seqs, model.cfg.height, model.cfg.width, model.cfg.depth_normalisation)}
+    if model.cfg.use_dgf:  # the training depth's provenance: dbvio-run warns when fed another source
+        from dbvio_runtime.depth_provenance import common_source
+
+        meta["depth_source"] = common_source([getattr(s, "depth_provenance", None) for s in train_seqs])
     calib = _calibration(train_seqs, model.cfg, plan.calibration_pairs)
     export_model(model, out / "model", meta=meta, int8=True, calibration=calib, decoder="dual")
     if "no_db" in plan.methods:

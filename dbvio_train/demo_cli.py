@@ -35,9 +35,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget-s", type=float, default=-1.0,
                     help="wall-clock budget of the whole demo in s (default: the plan's, 900 for the full demo; "
                          "0 = none, train every configured step)")
-    ap.add_argument("--depth-source", choices=("rendered", "stereo"), default="rendered",
-                    help="DGF depth: rendered (exact) or stereo (SGBM on a rendered right camera, 0.54 m baseline; "
-                         "training and the runtime both use it)")
+    ap.add_argument("--depth-source", choices=demo.DEPTH_SOURCES, default=None,
+                    help="DGF depth: stereo (SGBM on a rendered right camera, 0.54 m baseline; training and the "
+                         "runtime both use it) or rendered (exact); default: "
+                         + ", ".join(f"{k} {v}" for k, v in demo.DEFAULT_DEPTH_SOURCE.items())
+                         + " (the wide worlds: monocular-like)")
     ap.add_argument("--peers", action="store_true",
                     help="afterwards, add the VS-VIO and Open3D RGB-D rows on the same held-out sequences "
                          "(dbvio_train.demo_peers; Open3D needs the study extra)")
@@ -51,8 +53,7 @@ def main(argv: list[str] | None = None) -> int:
                   depth_source=args.depth_source, preset=args.preset, world=args.world,
                   wide_without=tuple(args.wide_without), init_frontend=args.init_frontend)
     if args.peers:
-        run_peers(args.out, quick=args.quick, seed=args.seed, preset=args.preset,
-                  depth_source=args.depth_source, progress=not args.quiet)
+        run_peers(args.out, quick=args.quick, seed=args.seed, preset=args.preset, progress=not args.quiet)
     return 0
 
 

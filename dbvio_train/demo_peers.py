@@ -57,9 +57,9 @@ TUNING_SEQUENCES = 2
 
 
 def run_peers(out: str | Path, quick: bool = False, seed: int = 0, preset: str = "car",
-              depth_source: str = "rendered", progress: bool = True,
-              peers: tuple[str, ...] = ("vsvio", "open3d_rgbd")) -> dict[str, Any]:
-    """Add the peer rows to the demo in ``out`` (its ``results.json`` must exist); returns the new results."""
+              progress: bool = True, peers: tuple[str, ...] = ("vsvio", "open3d_rgbd")) -> dict[str, Any]:
+    """Add the peer rows to the demo in ``out`` (its ``results.json`` must exist, and says the depth
+    source the demo used); returns the new results."""
     from dbvio_runtime.trajectory_io import read_tum
     from dbvio_train import demo
     from dbvio_train.train.config import load_config
@@ -69,7 +69,7 @@ def run_peers(out: str | Path, quick: bool = False, seed: int = 0, preset: str =
     out = Path(out)
     results = json.loads((out / "results.json").read_text())
     plan = _plan(demo, quick, preset)
-    if depth_source == "stereo":
+    if results.get("depth_source", "rendered") == "stereo":
         plan = dataclasses.replace(plan, stereo_baseline_m=0.54)
     t0 = time.perf_counter()
     world = results.get("world", {})

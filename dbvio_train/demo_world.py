@@ -17,8 +17,9 @@ the clean world's shortcuts:
 * the platform's IMU unit: car -- one OXTS RT3003 unit, MAV -- one ADIS16448 unit with rotor
   vibration (as the MAV demo always has);
 * the depth a device without a depth sensor has: monocular-like degraded depth
-  (:data:`WIDE_DEPTH`, the study's ``mono`` row).  Stereo is not offered: the imaging chain
-  renders one camera (``make_sequence`` refuses ``imaging`` with a right camera).
+  (:data:`WIDE_DEPTH`, the study's ``mono`` row).  Stereo with the wide world is not offered: it
+  was not trained or measured (``make_sequence`` can render a stereo pair through an imaging
+  chain; the default world's stereo demo uses that for its OOD set).
 
 ``mixed`` is ``wide`` except that every second training sequence keeps the default world's
 images (appearance and imaging chain; its motion, IMU unit and depth stay wide), so that half the

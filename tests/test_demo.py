@@ -33,6 +33,14 @@ def test_quick_demo_end_to_end(tmp_path):
             assert math.isfinite(results[method][key]), (method, key)
     report = (out / "report.md").read_text()
     assert "| DB-VIO (runtime, fp32) |" in report and "IMU dead reckoning" in report
+    # issue 17: the car demo trains and runs on the depth a car rig has -- stereo, computed by dbvio-run
+    # from each held-out folder's cam0/cam1 (no depth0 written), the OOD and standing-still sets too
+    assert results["depth_source"] == "stereo" and results["plan"]["stereo_baseline_m"] == 0.54
+    assert json.loads((out / "model" / "manifest.json").read_text())["meta"]["depth_source"] == {"source": "stereo"}
+    for seq in (*results["held_out_sequences"], *results["ood"]["sequences"].values(),
+                *results["static_check"]["sequences"]):
+        mav = out / "data" / seq / "mav0"
+        assert (mav / "cam1" / "data.csv").is_file() and not (mav / "depth0").exists(), seq
     for seq in results["held_out_sequences"]:
         assert (out / "data" / seq / "mav0" / "cam0" / "data.csv").is_file()
         for method in METHODS + ("ground_truth",):

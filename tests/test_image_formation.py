@@ -161,3 +161,38 @@ def test_a_recorded_imaging_chain_reads_back_as_drawn():
     for family in ("train", "ood"):
         p = imf.sample_camera_and_imaging(np.random.default_rng(11), VIRTUAL, family)
         assert recorded_imaging(json.loads(json.dumps(p.to_dict()))) == p
+
+
+def test_a_stereo_pair_goes_through_one_imaging_chain():
+    """A stereo rig with a drawn sensor: both cameras share the lens, grey sensor and exposure series,
+    not their noise; the pair, remapped into the training camera, gives stereo depth close to the
+    rendered one (what the stereo demo's OOD set trains none of and runs on)."""
+    kw = dict(seconds=1.0, height=64, width=128, seed=5, stereo_baseline_m=0.54, stereo_depth=True)
+    seq = make_sequence("car", imaging="ood", **kw)
+    left, right = seq.load_rgb(4), seq.load_right_rgb(4)
+    assert left.shape == right.shape == (64, 128, 3)
+    assert np.array_equal(right[..., 0], right[..., 2])  # the right camera is the same grey sensor
+    assert not np.array_equal(left, right)
+    d, g = seq.load_depth(4), seq.rendered_depth(4)
+    m = (d > 0) & (g > 1) & (g < 20)
+    assert m.sum() > 0.5 * ((g > 1) & (g < 20)).sum()
+    assert float(np.median(np.abs(d[m] - g[m]) / g[m])) < 0.3  # OOD imaging: ~0.15 measured (clean pair: ~0.04)
+    again = make_sequence("car", imaging="ood", **kw)
+    np.testing.assert_array_equal(again.load_right_rgb(4), right)  # deterministic
+    np.testing.assert_array_equal(again.load_depth(4), d)
+
+
+def test_the_two_cameras_of_a_chain_share_exposure_not_noise():
+    from dbvio_train.data.synthetic.image_formation import ImageFormation
+
+    params = imf.sample_camera_and_imaging(np.random.default_rng(3), VIRTUAL, "train")
+    flat = lambda T, K, h, w: (np.full((h, w, 3), 0.5, np.float32), np.full((h, w), 5.0, np.float32))  # noqa: E731
+    still = lambda t: np.repeat(np.eye(4)[None], len(np.atleast_1d(t)), 0)  # noqa: E731
+    a = ImageFormation(params, VIRTUAL, flat, still, 10, noise_stream=2)
+    b = ImageFormation(params, VIRTUAL, flat, still, 10, noise_stream=3)
+    np.testing.assert_array_equal(a.brightness, b.brightness)
+    fa, fb = a.sensor_frame(2, 0.2)[0].astype(float), b.sensor_frame(2, 0.2)[0].astype(float)
+    assert not np.array_equal(fa, fb)
+    assert abs(fa.mean() - fb.mean()) < 1.0  # one exposure: same mean level, different noise
+    np.testing.assert_array_equal(a.sensor_frame(2, 0.2)[0], ImageFormation(params, VIRTUAL, flat, still, 10)
+                                  .sensor_frame(2, 0.2)[0])  # the left camera's draws are unchanged

@@ -24,6 +24,7 @@ seeded by its caller.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 from typing import Any, Callable
 
 import numpy as np
@@ -60,19 +61,29 @@ def render_K(cam: CameraModel) -> NDArray[np.float64]:
 
 
 # ---------------------------------------------------------------------- optics and motion
+@lru_cache(maxsize=16)
+def _rays(cam: CameraModel, h: int, w: int) -> NDArray[np.float64]:
+    """``(h, w, 3)`` rays ``(x, y, 1)`` of every pixel of ``cam`` (computed once per camera: every
+    blur tap and the rolling shutter of every frame reuse them)."""
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    xy = cam.unproject_normalised(np.stack([u, v], -1).reshape(-1, 2)).reshape(h, w, 2)
+    rays = np.concatenate([xy, np.ones((h, w, 1))], -1)
+    rays.flags.writeable = False
+    return rays
+
+
 def _reproject_maps(depth: NDArray, cam: CameraModel, T_ref_other: NDArray) -> tuple[NDArray, NDArray]:
     """Where pixel p's scene point (seen at p by camera 'other', depth from the reference frame)
     lies in the reference image.  ``T_ref_other``: (4, 4) or one per row (H, 4, 4); ``cam``: a pinhole
     camera (the cover), its rays :meth:`~dbvio_runtime.camera.CameraModel.unproject_normalised`."""
     h, w = depth.shape
-    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     z = np.where(depth > 0, depth, 1e4)[..., None]  # background: far away, only rotation moves it
-    X = np.concatenate([cam.unproject_normalised(np.stack([u, v], -1)).reshape(h, w, 2) * z, z], -1)
+    X = _rays(cam, h, w) * z
     T = np.asarray(T_ref_other, dtype=np.float64)
     if T.ndim == 2:
         Y = X @ T[:3, :3].T + T[:3, 3]
-    else:  # per row
-        Y = np.einsum("hij,hwj->hwi", T[:, :3, :3], X) + T[:, None, :3, 3]
+    else:  # per row: (h, w, 3) @ (h, 3, 3), one rotation per row
+        Y = X @ T[:, :3, :3].transpose(0, 2, 1) + T[:, None, :3, 3]
     zz = np.maximum(Y[..., 2], 1e-6)
     return ((cam.fx * Y[..., 0] / zz + cam.cx).astype(np.float32), (cam.fy * Y[..., 1] / zz + cam.cy).astype(np.float32))
 
@@ -302,10 +313,12 @@ class ImageFormation:
 
     ``render(T_world_cam, K, height, width) -> (rgb float [0, 1], depth)``: a pinhole renderer;
     ``pose_at(times_s) -> (n, 4, 4)`` T_world_cam at any instants (motion blur, rolling shutter).
+    ``noise_stream``: which noise draws this camera takes; a stereo rig's two cameras share the
+    sensor model and the exposure series (one trigger, one auto-exposure) but not their noise.
     """
 
     def __init__(self, params: ImagingParams, virtual: CameraModel, render: Callable, pose_at: Callable,
-                 n_frames: int, blur_taps: int = 5):
+                 n_frames: int, blur_taps: int = 5, noise_stream: int = 2):
         self.params, self.virtual = params, virtual
         self.cover = cover_camera(params.sensor)
         self.K_cover = render_K(self.cover)
@@ -314,6 +327,7 @@ class ImageFormation:
         self.to_virtual = CameraRemap(params.sensor, virtual, oversample=1)  # what dbvio-run applies
         self.brightness = brightness_series(params, n_frames)
         self.blur_taps = blur_taps
+        self.noise_stream = int(noise_stream)
 
     def sensor_frame(self, i: int, t_s: float) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
         """Frame ``i`` (mid-exposure time ``t_s``) as the sensor records it, and its depth in sensor pixels."""
@@ -332,7 +346,7 @@ class ImageFormation:
         depth_s = self.to_sensor.depth(depth)
         lin = vignette(lin, p.vignetting, p.sensor)
         lin = expose(lin, float(self.brightness[i]))
-        rng = np.random.default_rng([p.seed, 2, i])
+        rng = np.random.default_rng([p.seed, self.noise_stream, i])
         lin = sensor_noise(lin, rng, p.full_well_e, p.read_noise_e, p.gain)
         img = gamma_encode(lin, p.gamma)
         if p.grayscale:
@@ -355,11 +369,11 @@ def resolve_imaging(imaging: str | ImagingParams, virtual: CameraModel, seed: in
 
 
 def scene_image_formation(params: ImagingParams, virtual: CameraModel, scene, pose_at: Callable,
-                          n_frames: int) -> ImageFormation:
+                          n_frames: int, noise_stream: int = 2) -> ImageFormation:
     """The chain over a :class:`~.scene.Scene` rendered by :mod:`.render` (cached renderers)."""
     from .render import renderer_for
 
     def render(T, K, h, w):
         return renderer_for(scene, K, h, w).render_float(T)
 
-    return ImageFormation(params, virtual, render, pose_at, n_frames)
+    return ImageFormation(params, virtual, render, pose_at, n_frames, noise_stream=noise_stream)

@@ -201,7 +201,10 @@ def make_sequence(
     ``stereo_depth`` (needs ``stereo_baseline_m``): ``load_depth`` is the runtime's stereo depth
     (:class:`dbvio_runtime.stereo.StereoDepthSource` on the rendered pair) instead of the rendered
     depth, so a model trains on the depth it will get from a stereo rig; ``seq.rendered_depth(i)``
-    keeps the exact one.
+    keeps the exact one.  With ``imaging`` both cameras go through the drawn sensor and imaging
+    chain (one sensor model and exposure series, independent noise), each remapped into the
+    training camera; the pair stays rectified there (same pinhole, an x baseline), and the stereo
+    depth is matched on it, as ``dbvio-run --depth stereo`` does on the written folder.
 
     ``imu_errors`` (default none: noise and bias random walk only) draws this sequence's IMU unit
     from a datasheet model (turn-on biases, scale, misalignment, vibration, saturation, clock
@@ -243,13 +246,16 @@ def make_sequence(
         gains = np.ones(n)
     cache: dict[int, tuple[NDArray, NDArray]] = {}
 
-    formation: list = []
+    formation: dict[str, object] = {}
+    T_lr = None  # left camera <- right camera (stereo only)
 
-    def chain():  # the imaging chain, built on first use
-        if not formation:
-            formation.append(scene_image_formation(seq.imaging_params, seq.camera, scene,
-                                                   lambda t: traj.T_world_body(t) @ T_bc, n))
-        return formation[0]
+    def chain(camera: str = "left"):  # the imaging chain of each camera, built on first use
+        if camera not in formation:
+            T_cam = T_bc if camera == "left" else T_bc @ T_lr
+            formation[camera] = scene_image_formation(seq.imaging_params, seq.camera, scene,
+                                                      lambda t: traj.T_world_body(t) @ T_cam, n,
+                                                      noise_stream=2 if camera == "left" else 3)
+        return formation[camera]
 
     def render(i: int) -> tuple[NDArray, NDArray]:
         if i not in cache:
@@ -268,15 +274,16 @@ def make_sequence(
         if not stereo_baseline_m > 0:
             raise InputError(f"stereo_baseline_m must be > 0, got {stereo_baseline_m}")
         T_rl = se3_from_rt(np.eye(3), np.array([-float(stereo_baseline_m), 0.0, 0.0]))
-    T_lr = None if T_rl is None else se3_from_rt(np.eye(3), np.array([float(stereo_baseline_m), 0.0, 0.0]))
+        T_lr = se3_from_rt(np.eye(3), np.array([float(stereo_baseline_m), 0.0, 0.0]))
 
     def render_right(i: int) -> NDArray:
         if i not in right_cache:
-            right_cache[i] = render_frame(scene, T_wc[i] @ T_lr, K, height, width, float(gains[i]))[0]
+            if imaging is not None:  # the same sensor, lens and exposure, its own noise (see the docstring)
+                right_cache[i] = chain("right").model_frame(i, float(times[i]))[0]
+            else:
+                right_cache[i] = render_frame(scene, T_wc[i] @ T_lr, K, height, width, float(gains[i]))[0]
         return right_cache[i]
 
-    if imaging is not None and T_rl is not None:
-        raise InputError("imaging (a randomised sensor) and stereo_baseline_m together are not supported yet")
     if stereo_depth and (T_rl is None or depth_degradation is not None):
         raise InputError("stereo_depth needs stereo_baseline_m and no depth_degradation")
     stereo_cache: dict[int, NDArray] = {}
@@ -310,6 +317,10 @@ def make_sequence(
     seq.frame_rate_hz, seq.imu_rate_hz, seq.preset, seq.replay_start_s = fps, fps * kpf, preset, replay_start
     if T_rl is not None:
         seq.T_right_left, seq.load_right_rgb = T_rl, render_right
+    if stereo_depth:  # recorded in a trained model's manifest; dbvio-run warns when it is fed another source
+        from dbvio_runtime.depth_provenance import describe_source
+
+        seq.depth_provenance = describe_source("stereo")
     seq.rendered_depth = lambda i: render(i)[1]
     seq.imaging_params = None if imaging is None else resolve_imaging(imaging, seq.camera, seed)
     seq.imaging = None if imaging is None else seq.imaging_params.to_dict()
