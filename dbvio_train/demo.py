@@ -255,17 +255,49 @@ def resolve_depth_source(preset: str, world: str, depth_source: str | None) -> s
     return DEFAULT_DEPTH_SOURCE.get(preset, "rendered") if depth_source is None else depth_source
 
 
-def _render(plan: DemoPlan, name: str, kw: dict[str, Any], **sequence_kwargs: Any):
-    """One demo sequence, rendered now (the renderer's cache keeps the frames)."""
+def _render(plan: DemoPlan, name: str, kw: dict[str, Any], depth: bool = True, **sequence_kwargs: Any):
+    """One demo sequence, rendered now (the renderer's cache keeps the frames): every frame, the
+    right camera's too, and (``depth``) the depth maps -- stereo matching is most of a stereo
+    sequence's cost, and here it runs on :func:`_render_many`'s threads."""
     from dbvio_train.data.synthetic import make_sequence
 
     stereo = {} if plan.stereo_baseline_m is None else {"stereo_baseline_m": plan.stereo_baseline_m,
                                                         "stereo_depth": True}
     seq = make_sequence(height=plan.height, width=plan.width, noise=_noise(kw["seed"], plan.acc_bias_m_s2),
                         name=name, **kw, **stereo, **sequence_kwargs)
+    right = getattr(seq, "load_right_rgb", None)
     for i in range(len(seq.times_s)):
         seq.load_rgb(i)
+        if right is not None:
+            right(i)
+        if depth:
+            seq.load_depth(i)
     return seq
+
+
+def _render_many(plan: DemoPlan, jobs: list[tuple[str, dict[str, Any]]], desc: str, progress: bool,
+                 depth: bool = True, **sequence_kwargs: Any) -> list:
+    """``_render`` of every ``(name, kwargs)`` job, in order, on up to two threads.
+
+    Why: rendering is NumPy and OpenCV work that releases the GIL, and the demo's data stage
+    otherwise leaves the second core idle.  Every sequence is deterministic from its own seed,
+    so the frames do not depend on the order or the thread (the default world's digest test
+    pins them)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from tqdm import tqdm
+
+    from dbvio_runtime.cpu import physical_cores
+
+    workers = max(1, min(2, physical_cores(), len(jobs)))
+    with ThreadPoolExecutor(workers) as pool, tqdm(total=len(jobs), desc=desc, unit="seq",
+                                                   disable=not progress) as bar:
+        futures = [pool.submit(_render, plan, name, kw, depth, **sequence_kwargs) for name, kw in jobs]
+        out = []
+        for f in futures:
+            out.append(f.result())
+            bar.update(1)
+    return out
 
 
 def make_datasets(plan: DemoPlan, seed: int = 0, progress: bool = True, world: str = "default",
@@ -274,14 +306,11 @@ def make_datasets(plan: DemoPlan, seed: int = 0, progress: bool = True, world: s
 
     ``sequence_kwargs`` go to every ``make_sequence`` call (dbvio-study's depth rows pass
     ``depth_degradation``)."""
-    from tqdm import tqdm
-
     specs = dataset_specs(plan, seed, world, without)
-    train_seqs, test_seqs = [], []
-    for split, kw in tqdm(specs, desc="data: render", unit="seq", disable=not progress):
-        seq = _render(plan, f"{split}_{kw['preset']}_s{kw['seed']}", kw, **sequence_kwargs)
-        (train_seqs if split == "train" else test_seqs).append(seq)
-    return train_seqs, test_seqs
+    seqs = _render_many(plan, [(f"{split}_{kw['preset']}_s{kw['seed']}", kw) for split, kw in specs],
+                        "data: render", progress, **sequence_kwargs)
+    return ([s for (split, _), s in zip(specs, seqs) if split == "train"],
+            [s for (split, _), s in zip(specs, seqs) if split != "train"])
 
 
 def make_ood_sequences(plan: DemoPlan, seed: int = 0, progress: bool = True, world: str = "default",
@@ -290,13 +319,11 @@ def make_ood_sequences(plan: DemoPlan, seed: int = 0, progress: bool = True, wor
     rendered again with the ``"ood"`` imaging family (same trajectory, scene and IMU), named
     ``ood_test_...``.  Its settings are outside the wide world's ranges, and the default world
     trains on the clean pinhole camera alone, so in either world no training sequence had them."""
-    from tqdm import tqdm
-
     from dbvio_train.demo_world import ood_specs
 
     specs = ood_specs(dataset_specs(plan, seed, world, without), plan.ood_held_out)
-    return [_render(plan, f"ood_test_{kw['preset']}_s{kw['seed']}", kw)
-            for kw in tqdm(specs, desc="data: render OOD", unit="seq", disable=not progress)]
+    return _render_many(plan, [(f"ood_test_{kw['preset']}_s{kw['seed']}", kw) for kw in specs],
+                        "data: render OOD", progress, depth=False)  # only dbvio-run reads them
 
 
 def _steps_run(cfg: Any, cuts: list[dict[str, Any]]) -> dict[str, int]:
@@ -890,16 +917,14 @@ def make_static_sequences(plan: DemoPlan, seed: int = 0, progress: bool = True, 
                           without: tuple[str, ...] = ()) -> list:
     """The standing-still check's held-out sequences (:mod:`dbvio_train.demo_static`), in ``world``,
     named ``static_test_...``."""
-    from tqdm import tqdm
-
     from dbvio_train.demo_static import static_check_specs
     from dbvio_train.demo_world import world_specs
 
     specs = world_specs([("test", kw) for kw in static_check_specs(plan.preset, plan.static_held_out,
                                                                    plan.test_seconds, seed)],
                         plan.preset, world, seed, without)
-    return [_render(plan, f"static_test_{kw['preset']}_s{kw['seed']}", kw)
-            for _, kw in tqdm(specs, desc="data: render static check", unit="seq", disable=not progress)]
+    return _render_many(plan, [(f"static_test_{kw['preset']}_s{kw['seed']}", kw) for _, kw in specs],
+                        "data: render static check", progress, depth=False)  # only dbvio-run reads them
 
 
 def _runtime_trajectory(out: Path, method: str, seq, steps_csv: bool = False,

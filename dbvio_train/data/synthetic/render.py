@@ -14,6 +14,7 @@ sun (ambient + Lambert, optional Blinn-Phong highlights, contact darkening near 
 
 from __future__ import annotations
 
+import threading
 from collections import OrderedDict
 
 import numpy as np
@@ -156,20 +157,23 @@ def render_many(renderer: Renderer, poses: NDArray, exposure_gains: NDArray | No
 
 _CACHE: OrderedDict[tuple, Renderer] = OrderedDict()
 _CACHE_SIZE = 8
+_CACHE_LOCK = threading.Lock()
 
 
 def renderer_for(scene: Scene, K: NDArray, height: int, width: int, backend: str = "auto") -> Renderer:
     """A cached :class:`Renderer` (the cache holds the scene: ids are not reused while cached)."""
     K = np.asarray(K, dtype=np.float64)
     key = (id(scene), K.tobytes(), int(height), int(width), backend)
-    r = _CACHE.get(key)
-    if r is None or r.scene is not scene:
-        r = Renderer(scene, K, height, width, backend)
+    with _CACHE_LOCK:  # sequences render on several threads (dbvio_train.demo)
+        r = _CACHE.get(key)
+        if r is not None and r.scene is scene:
+            _CACHE.move_to_end(key)
+            return r
+    r = Renderer(scene, K, height, width, backend)  # outside the lock: other scenes need not wait
+    with _CACHE_LOCK:
         _CACHE[key] = r
         while len(_CACHE) > _CACHE_SIZE:
             _CACHE.popitem(last=False)
-    else:
-        _CACHE.move_to_end(key)
     return r
 
 
