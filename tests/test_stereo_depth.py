@@ -79,6 +79,31 @@ def test_stereo_euroc_layout_round_trip(tmp_path, stereo_seqs):
     assert c0 == seq.camera and c1 == seq.camera
     np.testing.assert_allclose(se3_inverse(T_b1) @ T_b0, seq.T_right_left, atol=1e-9)
     assert (mav / "cam1" / "data.csv").read_text() == (mav / "cam0" / "data.csv").read_text()
+    # the training loader reads cam1 back: the right frames, camera and extrinsics dbvio-run uses
+    from dbvio_train.data.euroc import load_euroc
+
+    back = load_euroc(tmp_path / "s")
+    np.testing.assert_array_equal(back.load_right_rgb(2), seq.load_right_rgb(2))
+    assert back.right_camera == seq.camera
+    np.testing.assert_allclose(back.T_right_left, seq.T_right_left, atol=1e-9)
+
+
+def test_a_peer_gets_stereo_depth_from_a_folder_without_depth0(tmp_path):
+    """The stereo demo's held-out folders have cam0/cam1 and no depth0 (dbvio-run computes the depth):
+    a classical peer reading them gets the same SGBM depth, not a 'no depth' error."""
+    from dbvio_train.data.synthetic import write_euroc
+    from dbvio_train.peers.inputs import load_peer_inputs, peer_inputs_from_sequence
+
+    seq = make_sequence("car", seconds=0.5, height=64, width=128, seed=2, stereo_baseline_m=0.54,
+                        stereo_depth=True)
+    write_euroc(seq, tmp_path / "s", depth=False)
+    assert not (tmp_path / "s" / "mav0" / "depth0").exists()
+    inputs = load_peer_inputs(tmp_path / "s")
+    assert inputs.depth_source == "stereo"
+    np.testing.assert_array_equal(inputs.depth(3), seq.load_depth(3))  # the runtime's SGBM, same pixels
+    with pytest.raises(Exception, match="no sequence depth"):
+        load_peer_inputs(tmp_path / "s", depth="sequence")
+    assert peer_inputs_from_sequence(seq, depth="none").depth is None
 
 
 def test_rig_errors():

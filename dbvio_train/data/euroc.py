@@ -33,7 +33,7 @@ from dbvio_runtime.camera import read_euroc_camera
 from dbvio_runtime.errors import DataFormatError
 from dbvio_runtime.formats import imread_rgb as _imread_rgb
 from dbvio_runtime.formats import parse_floats, parse_ns, read_depth_file, read_rows, require_dir, require_file
-from dbvio_runtime.geometry import quat_wxyz_to_matrix, se3_from_rt, so3_exp, so3_log
+from dbvio_runtime.geometry import quat_wxyz_to_matrix, se3_from_rt, se3_inverse, so3_exp, so3_log
 
 from .sequence import Sequence
 
@@ -165,4 +165,26 @@ def load_euroc(seq_dir: str | Path, name: str | None = None, cache_images: bool 
     seq.segments = segments
     seq.dropped = dropped
     seq.depth_provenance = read_depth_manifest(dep) if depth_loader is not None else None
+    _attach_right_camera(seq, mav, t_frames, T_bc)
     return seq
+
+
+def _attach_right_camera(seq: Sequence, mav: Path, t_frames: np.ndarray, T_bc: np.ndarray) -> None:
+    """A stereo recording's ``cam1`` (when it has one): ``seq.load_right_rgb(i)``, ``seq.right_camera``
+    and ``seq.T_right_left`` (right camera <- left camera, from both ``T_BS``, as ``dbvio-run``'s
+    rig reads them), so a peer can compute the stereo depth the runtime computes."""
+    cam1 = mav / "cam1"
+    if not (cam1 / "data.csv").is_file():
+        return
+    right_camera, T_b1 = read_euroc_camera(require_file(cam1 / "sensor.yaml", "sensor.yaml"),
+                                           mav / "imu0" / "sensor.yaml")
+    r_ts, r_files = _read_image_list(cam1 / "data.csv")
+    by_ts = dict(zip(r_ts.tolist(), r_files))
+    missing = [int(t) for t in t_frames if int(t) not in by_ts]
+    if missing:
+        raise DataFormatError(f"no right frame for frame timestamp {missing[0]} ns ({len(missing)} frames)",
+                              cam1 / "data.csv")
+    right_files = [by_ts[int(t)] for t in t_frames]
+    seq.right_camera = right_camera
+    seq.T_right_left = se3_inverse(T_b1) @ T_bc
+    seq.load_right_rgb = lambda i: _imread_rgb(right_files[i])

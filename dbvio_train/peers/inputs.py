@@ -4,8 +4,9 @@ Why here and not in each peer: every peer must get the same frames, depth, intri
 as the learned model and dead reckoning, from one definition.  The held-out folders the demo and
 the study write (``write_euroc``: cam0 PNGs, depth0 ``.npy`` metres, imu0, ground truth) are read
 with the training loader :func:`~dbvio_train.data.euroc.load_euroc`.  An in-memory stereo sequence
-(``make_sequence(stereo_baseline_m=...)``) without depth gets the runtime's stereo depth
-(``StereoDepthSource``), the depth ``dbvio-run`` computes from cam0/cam1.
+(``make_sequence(stereo_baseline_m=...)``) or a folder with ``cam1`` and no ``depth0`` (the stereo
+demo's) gets the runtime's stereo depth (``StereoDepthSource``), the depth ``dbvio-run`` computes
+from cam0/cam1.
 
 The initial state is the one dead reckoning gets in the demo (``dbvio_train.demo._dead_reckoning``):
 the true camera pose at frame 0 and the body velocity from the first three ground-truth
@@ -49,7 +50,7 @@ def _stereo_depth_loader(seq: Any):
     from dbvio_runtime.stereo import StereoDepthSource
 
     cam = seq.camera
-    src = StereoDepthSource(cam, cam, T_rl, min_depth_m=1.0)
+    src = StereoDepthSource(cam, getattr(seq, "right_camera", cam), T_rl, min_depth_m=1.0)
     return lambda i: src(seq.load_rgb(i), right(i))
 
 
