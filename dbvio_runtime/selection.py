@@ -10,6 +10,14 @@ machine has -- times each with the thread count it will run at, keeps the fastes
 the rest.  The small graphs (inertial encoders, decoder branches) are latency-bound and stay on
 onnxruntime's default file.
 
+A graph's trial runs it alone; in the step, OpenVINO's graphs alternate with onnxruntime's (two
+thread pools handing the two cores back and forth).  So when a first load puts a graph on
+OpenVINO, :func:`check_backend_mix` times whole steps of that mix against the same step with those
+graphs on their best onnxruntime candidate, in alternating blocks, and keeps the faster.  Measured
+on the small demo model (AVX-512 VNNI, no AMX): per-graph trials picked OpenVINO for both encoders
+(~26 % faster alone, and side by side), and the whole step then ran 1.13x the all-onnxruntime one;
+on the paper model the OpenVINO encoders won the step as well (``benchmarks/results/README.md``).
+
 The decision is cached beside the optimised graphs (``<cache>/choices/choice-<graph>-<key>.json``),
 keyed by the graph's and its variants' sha256, the CPU signature, the library versions and the
 thread count, so a second start on the same machine builds only the chosen session.  A
@@ -24,7 +32,7 @@ import json
 import time
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -36,8 +44,15 @@ from .manifest import BATCH_DIM, GraphSpec, Manifest
 from .options import BACKEND_CHOICES, BACKENDS, INT8_CONV_CHOICES
 from .schedule import CONV_GRAPHS
 
-#: timed runs per candidate (after two warm-up runs); the median decides
-TRIAL_RUNS = 5
+#: timed runs per candidate (after two warm-up runs); the fastest run decides.  Why not the
+#: median: interference (another process, the host) comes in bursts that slow several runs in a
+#: row and never speed one up; with a median of 5 such a burst once made OpenVINO's paper
+#: rgb_encoder 42.5 ms against 27.2 ms for the identical-sized depth_encoder in the same load, so
+#: the default step ran 1.09x the fastest mix (``benchmarks/run.py``, AVX-512 VNNI, no AMX)
+TRIAL_RUNS = 7
+#: :func:`check_backend_mix`: blocks of steps per configuration, alternating (first load only)
+STEP_TRIAL_BLOCKS = 4
+STEP_TRIAL_STEPS = 5
 
 
 @dataclass(frozen=True)
@@ -119,7 +134,7 @@ def trial_inputs(spec: GraphSpec, seed: int = 0) -> dict[str, np.ndarray]:
 
 
 def time_session(session: Any, feeds: dict[str, np.ndarray], runs: int = TRIAL_RUNS) -> float:
-    """Median wall time (ms) of ``runs`` runs after two warm-up runs."""
+    """Fastest wall time (ms) of ``runs`` runs after two warm-up runs (see :data:`TRIAL_RUNS`)."""
     for _ in range(2):
         session.run(feeds)
     times = []
@@ -127,7 +142,7 @@ def time_session(session: Any, feeds: dict[str, np.ndarray], runs: int = TRIAL_R
         t = time.perf_counter()
         session.run(feeds)
         times.append((time.perf_counter() - t) * 1e3)
-    return float(np.median(times))
+    return float(np.min(times))
 
 
 def _versions() -> dict[str, str]:
@@ -181,10 +196,34 @@ class Choice:
     timings_ms: dict[str, float]
     skipped: dict[str, str]
     cached: bool
+    #: the fastest onnxruntime candidate of a fresh trial (what :func:`check_backend_mix` weighs
+    #: an OpenVINO winner against), None when cached or when none was timed
+    best_onnxruntime: Candidate | None = None
+    #: :func:`check_backend_mix`'s median step times (ms), when it ran
+    step_trial_ms: dict[str, float] | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return {"graph": self.graph, "backend": self.chosen.backend, "variant": self.chosen.variant,
-                "timings_ms": self.timings_ms, "skipped": self.skipped, "cached": self.cached}
+        d = {"graph": self.graph, "backend": self.chosen.backend, "variant": self.chosen.variant,
+             "timings_ms": self.timings_ms, "skipped": self.skipped, "cached": self.cached}
+        if self.step_trial_ms is not None:
+            d["step_trial_ms"] = self.step_trial_ms
+        return d
+
+
+def _choice_cache(opts: Any) -> ChoiceCache | None:
+    cache_dir = opts.resolved_graph_cache()
+    return ChoiceCache(Path(cache_dir) / "choices") if cache_dir is not None else None
+
+
+def _store_choice(spec: GraphSpec, key: str, chosen: Candidate, record: dict[str, Any], opts: Any) -> None:
+    cache = _choice_cache(opts)
+    if cache is None:
+        return
+    try:
+        cache.store(spec, key, chosen, record)
+    except OSError as e:
+        warnings.warn(f"dbvio_runtime: cannot record the choice for {spec.name!r} in {str(cache.root)!r} ({e}); "
+                      "it will be measured again at the next load", RuntimeWarning, stacklevel=3)
 
 
 def open_chosen(manifest: Manifest, spec: GraphSpec, threads: int | None, opts: Any) -> tuple[Any, Choice]:
@@ -192,8 +231,7 @@ def open_chosen(manifest: Manifest, spec: GraphSpec, threads: int | None, opts: 
     cands = candidates(spec, opts.backend, opts.int8_conv, has_dynamic_int8(manifest, spec))
     if len(cands) == 1:
         return open_candidate(manifest, spec, cands[0], threads, opts), Choice(spec.name, cands[0], {}, {}, False)
-    cache_dir = opts.resolved_graph_cache()
-    cache = ChoiceCache(Path(cache_dir) / "choices") if cache_dir is not None else None
+    cache = _choice_cache(opts)
     key = choice_key(spec, cands, threads)
     hit = cache.lookup(spec, key, cands) if cache else None
     if hit is not None:
@@ -229,14 +267,73 @@ def open_chosen(manifest: Manifest, spec: GraphSpec, threads: int | None, opts: 
         release_freed_heap()
         chosen_session = open_candidate(manifest, spec, best[1], threads, opts)
     del last
-    choice = Choice(spec.name, best[1], timings, skipped, False)
-    if cache is not None:
-        try:
-            cache.store(spec, key, best[1], {"timings_ms": timings, "skipped": skipped, "threads": threads})
-        except OSError as e:
-            warnings.warn(f"dbvio_runtime: cannot record the choice for {spec.name!r} in {str(cache_dir)!r} ({e}); "
-                          "it will be measured again at the next load", RuntimeWarning, stacklevel=2)
+    ort = [c for c in cands if c.backend == "onnxruntime" and c.label in timings]
+    choice = Choice(spec.name, best[1], timings, skipped, False,
+                    best_onnxruntime=min(ort, key=lambda c: timings[c.label]) if ort else None)
+    _store_choice(spec, key, best[1], {"timings_ms": timings, "skipped": skipped, "threads": threads}, opts)
     return chosen_session, choice
+
+
+def step_trial_env(manifest: Manifest) -> dict[str, np.ndarray]:
+    """Random values for every graph input of a step (graph outputs replace theirs as the step runs)."""
+    env: dict[str, np.ndarray] = {}
+    for g in manifest.graphs:
+        for k, v in trial_inputs(g).items():
+            env.setdefault(k, v)
+    return env
+
+
+def time_steps(manifest: Manifest, session_sets: Sequence[dict[str, Any]], opts: Any) -> list[float]:
+    """Median wall time (ms) of a whole step over each set of sessions, run as the odometer runs
+    them (:class:`~dbvio_runtime.schedule.GraphRunner`, the options' workers), in alternating blocks."""
+    from .schedule import GraphRunner, graph_levels, resolve_threads
+
+    levels = graph_levels(manifest)
+    workers = resolve_threads(opts.threads) if opts.parallel else 1
+    env = step_trial_env(manifest)
+    runners = [GraphRunner(s, levels, workers) for s in session_sets]
+    times: list[list[float]] = [[] for _ in runners]
+    try:
+        for r in runners:
+            for _ in range(2):
+                r.run(env)
+        for _ in range(STEP_TRIAL_BLOCKS):
+            for r, t in zip(runners, times):
+                for _ in range(STEP_TRIAL_STEPS):
+                    a = time.perf_counter()
+                    r.run(env)
+                    t.append((time.perf_counter() - a) * 1e3)
+    finally:
+        for r in runners:
+            r.close()
+    return [float(np.median(t)) for t in times]
+
+
+def check_backend_mix(manifest: Manifest, sessions: dict[str, Any], choices: dict[str, Choice],
+                      plan: dict[str, int | None], opts: Any) -> None:
+    """Whole-step check of a fresh choice that put graphs on OpenVINO (see the module docstring):
+    ``sessions`` and ``choices`` are updated in place, and the cache records the outcome."""
+    flip = {n: c.best_onnxruntime for n, c in choices.items()
+            if not c.cached and c.chosen.backend == "openvino" and c.best_onnxruntime is not None}
+    if not flip or opts.backend != "auto":
+        return
+    alt = dict(sessions)
+    for n, cand in flip.items():
+        alt[n] = open_candidate(manifest, manifest.graph(n), cand, plan[n], opts)
+    mixed_ms, ort_ms = time_steps(manifest, (sessions, alt), opts)
+    record = {"with_openvino": mixed_ms, "onnxruntime": ort_ms}
+    keep_ort = ort_ms < mixed_ms
+    for n, cand in flip.items():
+        c = choices[n]
+        if keep_ort:
+            sessions[n] = alt[n]
+        choices[n] = replace(c, chosen=cand if keep_ort else c.chosen, step_trial_ms=record)
+        spec = manifest.graph(n)
+        key = choice_key(spec, candidates(spec, opts.backend, opts.int8_conv, has_dynamic_int8(manifest, spec)),
+                         plan[n])
+        _store_choice(spec, key, choices[n].chosen, {"timings_ms": c.timings_ms, "skipped": c.skipped,
+                                                     "threads": plan[n], "step_trial_ms": record}, opts)
+    del alt
 
 
 def release_freed_heap() -> bool:
@@ -274,10 +371,12 @@ def load_sessions(manifest: Manifest, opts: Any, choices: dict[str, Choice] | No
     from .schedule import graph_levels, thread_plan
 
     plan = thread_plan(graph_levels(manifest), opts.threads, opts.small_graph_threads, opts.parallel)
-    sessions = {}
+    sessions: dict[str, Any] = {}
+    made: dict[str, Choice] = {}
     for g in manifest.graphs:
-        sessions[g.name], choice = open_chosen(manifest, g, plan[g.name], opts)
-        if choices is not None:
-            choices[g.name] = choice
+        sessions[g.name], made[g.name] = open_chosen(manifest, g, plan[g.name], opts)
+    check_backend_mix(manifest, sessions, made, plan, opts)
+    if choices is not None:
+        choices.update(made)
     release_freed_heap()
     return sessions

@@ -262,3 +262,67 @@ def test_run_and_shrink_arena_is_a_plain_run_on_the_shared_arena():
     assert np.array_equal(session.run(env)["y"], shrunk["y"])  # the session runs on after its arena shrank
     assert np.array_equal(GraphSession(spec, model.SerializeToString(), OdometerOptions(
         threads=1, memory_arena="session")).run_and_shrink_arena(env)["y"], shrunk["y"])
+
+
+def _mix_setup(monkeypatch, tmp_path, step_ms, cached=False, backend="auto"):
+    """``check_backend_mix`` over fake sessions: rgb_encoder chose OpenVINO in its own trial."""
+    from types import SimpleNamespace
+
+    from dbvio_runtime import selection
+    from dbvio_runtime.selection import Choice
+
+    calls = []
+    spec = SimpleNamespace(name="rgb_encoder", sha256="0" * 64, variants=())
+    manifest = SimpleNamespace(graph=lambda n: spec)
+    monkeypatch.setattr(selection, "open_candidate", lambda m, s, cand, threads, opts: _FakeSession(cand))
+    monkeypatch.setattr(selection, "candidates", lambda *a, **k: [Candidate("onnxruntime"), Candidate("openvino")])
+    monkeypatch.setattr(selection, "has_dynamic_int8", lambda *a: False)
+    monkeypatch.setattr(selection, "time_steps", lambda m, sets, opts: calls.append(len(sets)) or list(step_ms))
+    ov = _FakeSession(Candidate("openvino"))
+    sessions = {"rgb_encoder": ov, "branch_rot": _FakeSession(Candidate("onnxruntime"))}
+    choices = {"rgb_encoder": Choice("rgb_encoder", Candidate("openvino"), {"onnxruntime": 0.8, "openvino": 0.6}, {},
+                                     cached, best_onnxruntime=None if cached else Candidate("onnxruntime")),
+               "branch_rot": Choice("branch_rot", Candidate("onnxruntime"), {}, {}, False)}
+    opts = OdometerOptions(threads=2, graph_cache=str(tmp_path / "cache"), backend=backend)
+    selection.check_backend_mix(manifest, sessions, choices, {"rgb_encoder": 1, "branch_rot": 1}, opts)
+    return sessions, choices, calls, ov
+
+
+def test_a_whole_step_decides_an_openvino_choice_against_onnxruntime(monkeypatch, tmp_path):
+    """The small demo model's case: OpenVINO won each encoder's own trial, the step ran slower with it."""
+    sessions, choices, calls, ov = _mix_setup(monkeypatch, tmp_path, (5.4, 4.8))
+    assert calls == [2]  # both sets of sessions timed in one trial
+    rgb = choices["rgb_encoder"]
+    assert rgb.chosen == Candidate("onnxruntime") and sessions["rgb_encoder"] is not ov
+    assert sessions["rgb_encoder"].cand == Candidate("onnxruntime")
+    assert rgb.step_trial_ms == {"with_openvino": 5.4, "onnxruntime": 4.8}
+    assert rgb.to_dict()["step_trial_ms"] == rgb.step_trial_ms and rgb.timings_ms["openvino"] == 0.6
+    assert choices["branch_rot"].step_trial_ms is None  # graphs on onnxruntime are not touched
+    (rec,) = [json.loads(f.read_text()) for f in (tmp_path / "cache" / "choices").glob("choice-rgb_encoder-*.json")]
+    assert rec["backend"] == "onnxruntime" and rec["step_trial_ms"] == rgb.step_trial_ms  # the next load reads it
+
+
+def test_the_step_keeps_openvino_where_it_wins_the_step_too(monkeypatch, tmp_path):
+    sessions, choices, calls, ov = _mix_setup(monkeypatch, tmp_path, (4.0, 4.8))
+    assert choices["rgb_encoder"].chosen == Candidate("openvino") and sessions["rgb_encoder"] is ov
+    assert choices["rgb_encoder"].step_trial_ms == {"with_openvino": 4.0, "onnxruntime": 4.8}
+
+
+@pytest.mark.parametrize("case", ["cached", "forced"])
+def test_no_step_trial_for_a_cached_or_forced_choice(monkeypatch, tmp_path, case):
+    sessions, choices, calls, ov = _mix_setup(monkeypatch, tmp_path, (9.0, 1.0), cached=case == "cached",
+                                              backend="openvino" if case == "forced" else "auto")
+    assert calls == [] and sessions["rgb_encoder"] is ov and choices["rgb_encoder"].step_trial_ms is None
+
+
+@pytest.mark.skipif(not openvino_available(), reason="openvino not installed (pip install dbvio-runtime[openvino])")
+def test_time_steps_runs_real_steps_over_both_backends(lowered_int8, tmp_path):
+    """The step trial on a real manifest: whole steps over both sets of sessions, as the odometer runs them."""
+    from dbvio_runtime import selection
+
+    opts = _opts(tmp_path, backend="onnxruntime")
+    m = Manifest.load(lowered_int8)
+    ort = selection.load_sessions(m, opts)
+    mixed = dict(ort, rgb_encoder=selection.open_candidate(m, m.graph("rgb_encoder"), Candidate("openvino"), 1, opts))
+    ms = selection.time_steps(m, (mixed, ort), opts)
+    assert len(ms) == 2 and all(np.isfinite(ms)) and min(ms) > 0
