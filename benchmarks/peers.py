@@ -10,7 +10,11 @@ odometry); then every peer runs on the demo's four held-out sequences (the same 
 IMU noise and bias as ``dbvio-demo``) rendered at that resolution, scored with the demo's metrics
 (t_rel / r_rel over the preset's lengths -- car 100-800 m, mav 20-110 m -- ATE unaligned and SE(3)-aligned).
 
-    python -m benchmarks.peers [--preset car|mav] [--quick] [--out benchmarks/results]
+    python -m benchmarks.peers [--preset car|mav] [--quick] [--out benchmarks/results] [--depth stereo]
+
+``--depth stereo``: every sequence renders a right camera 0.54 m away and the peers get the runtime's
+SGBM depth of the pair (the car demo's default depth source) instead of the rendered depth; the
+results go to ``...-heldout-stereo.{json,md}``.
 """
 
 from __future__ import annotations
@@ -47,12 +51,17 @@ def _specs(quick: bool, preset: str = "car"):
     return plan, tune_specs, test
 
 
-def _make(plan, kw: dict, split: str, h: int, w: int):
+#: ``--depth stereo``: the car demo's stereo rig (KITTI's baseline)
+STEREO_BASELINE_M = 0.54
+
+
+def _make(plan, kw: dict, split: str, h: int, w: int, depth: str = "rendered"):
     from dbvio_train.data.synthetic import make_sequence
     from dbvio_train.demo import _noise  # the demo's per-seed IMU bias: the same IMU the model and DR get
 
+    stereo = {"stereo_baseline_m": STEREO_BASELINE_M, "stereo_depth": True} if depth == "stereo" else {}
     return make_sequence(height=h, width=w, noise=_noise(kw["seed"], plan.acc_bias_m_s2),
-                         name=f"{split}_{kw['preset']}_s{kw['seed']}", **kw)
+                         name=f"{split}_{kw['preset']}_s{kw['seed']}", **kw, **stereo)
 
 
 def _summary(s: dict[str, Any]) -> dict[str, Any]:
@@ -60,7 +69,7 @@ def _summary(s: dict[str, Any]) -> dict[str, Any]:
 
 
 def run(quick: bool, out: Path, resolutions: list[tuple[int, int]], preset: str = "car",
-        skip: tuple[str, ...] = ()) -> dict[str, Any]:
+        skip: tuple[str, ...] = (), depth: str = "rendered") -> dict[str, Any]:
     """``skip``: visual peers (``rgbd_pnp``, ``open3d_rgbd``) left out, recorded as skipped (one that
     diverges at a resolution costs the most time there); ``gtsam_vio`` builds on the other."""
     from dbvio_train.demo import _environment
@@ -72,7 +81,7 @@ def run(quick: bool, out: Path, resolutions: list[tuple[int, int]], preset: str 
     tune_lengths = (10.0, 20.0, 40.0) if quick else _TUNING[preset][1]
     lengths = (20.0, 40.0, 60.0) if quick else plan.lengths_m
     res: dict[str, Any] = {"commit": git_commit() or "", "environment": _environment(), "quick": quick,
-                           "preset": preset, "skipped": sorted(skip),
+                           "preset": preset, "skipped": sorted(skip), "depth": depth,
                            "tuning_sequences": [f"train_{k['preset']}_s{k['seed']}" for k in tune_specs],
                            "tuning_lengths_m": tune_lengths, "lengths_m": list(lengths), "resolutions": {}}
     t_all = time.perf_counter()
@@ -82,7 +91,7 @@ def run(quick: bool, out: Path, resolutions: list[tuple[int, int]], preset: str 
         t0 = time.perf_counter()
         cases = []
         for kw in tune_specs:
-            s = _make(plan, kw, "train", h, w)
+            s = _make(plan, kw, "train", h, w, depth)
             cases.append(TuningCase(peer_inputs_from_sequence(s), s.T_world_cam))
         tuned: dict[str, dict] = {}
         for peer in ("rgbd_pnp", "open3d_rgbd"):
@@ -106,7 +115,7 @@ def run(quick: bool, out: Path, resolutions: list[tuple[int, int]], preset: str 
         r["tuning_wall_s"] = time.perf_counter() - t0
         del cases
         for kw in test_specs:
-            seq = _make(plan, kw, "test", h, w)
+            seq = _make(plan, kw, "test", h, w, depth)
             inputs = peer_inputs_from_sequence(seq)
             per: dict[str, Any] = {}
             visual = {}
@@ -150,6 +159,7 @@ def _fmt(v, d):
 def markdown(res: dict[str, Any]) -> str:
     lines = [f"# Classical peers on the {res.get('preset', 'car')} demo's held-out sequences (commit `{res['commit']}`)", "",
              f"Machine: {res['environment']['cpu']}, {res['environment']['cpu_count']} CPUs (shared with other jobs). "
+             f"Depth: {res.get('depth', 'rendered')}. "
              f"Tuned on {', '.join(res['tuning_sequences'])} only. t_rel (%) / r_rel (deg/km) over "
              f"{', '.join(f'{x:g}' for x in res['lengths_m'])} m; ATE (m) unaligned / SE(3)-aligned.", ""]
     for key, r in res["resolutions"].items():
@@ -187,12 +197,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--preset", choices=tuple(_TUNING), default="car")
     ap.add_argument("--skip", nargs="+", default=[], choices=("rgbd_pnp", "open3d_rgbd"),
                     help="leave these visual peers out (recorded as skipped); at least one must stay")
+    ap.add_argument("--depth", choices=("rendered", "stereo"), default="rendered",
+                    help="the peers' depth: rendered (exact) or the runtime's stereo depth of a right camera")
     a = ap.parse_args(argv)
     if len(set(a.skip)) == 2:
         ap.error("--skip: gtsam_vio needs one visual peer")
     resolutions = [tuple(int(v) for v in r.split("x")) for r in a.resolutions.split(",")]
-    res = run(a.quick, a.out, resolutions, a.preset, tuple(a.skip))
-    stem = ("peers-demo-heldout" if a.preset == "car" else f"peers-demo-{a.preset}-heldout") + ("-quick" if a.quick else "")
+    res = run(a.quick, a.out, resolutions, a.preset, tuple(a.skip), a.depth)
+    stem = (("peers-demo-heldout" if a.preset == "car" else f"peers-demo-{a.preset}-heldout")
+            + ("-stereo" if a.depth == "stereo" else "") + ("-quick" if a.quick else ""))
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / f"{stem}.json").write_text(json.dumps(res, indent=1, default=str))
     (a.out / f"{stem}.md").write_text(markdown(res))
