@@ -201,6 +201,8 @@ class Choice:
     best_onnxruntime: Candidate | None = None
     #: :func:`check_backend_mix`'s median step times (ms), when it ran
     step_trial_ms: dict[str, float] | None = None
+    #: the choice cache's key of a fresh trial (where the step trial records its outcome)
+    cache_key: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = {"graph": self.graph, "backend": self.chosen.backend, "variant": self.chosen.variant,
@@ -269,7 +271,7 @@ def open_chosen(manifest: Manifest, spec: GraphSpec, threads: int | None, opts: 
     del last
     ort = [c for c in cands if c.backend == "onnxruntime" and c.label in timings]
     choice = Choice(spec.name, best[1], timings, skipped, False,
-                    best_onnxruntime=min(ort, key=lambda c: timings[c.label]) if ort else None)
+                    best_onnxruntime=min(ort, key=lambda c: timings[c.label]) if ort else None, cache_key=key)
     _store_choice(spec, key, best[1], {"timings_ms": timings, "skipped": skipped, "threads": threads}, opts)
     return chosen_session, choice
 
@@ -328,11 +330,10 @@ def check_backend_mix(manifest: Manifest, sessions: dict[str, Any], choices: dic
         if keep_ort:
             sessions[n] = alt[n]
         choices[n] = replace(c, chosen=cand if keep_ort else c.chosen, step_trial_ms=record)
-        spec = manifest.graph(n)
-        key = choice_key(spec, candidates(spec, opts.backend, opts.int8_conv, has_dynamic_int8(manifest, spec)),
-                         plan[n])
-        _store_choice(spec, key, choices[n].chosen, {"timings_ms": c.timings_ms, "skipped": c.skipped,
-                                                     "threads": plan[n], "step_trial_ms": record}, opts)
+        if c.cache_key is not None:
+            _store_choice(manifest.graph(n), c.cache_key, choices[n].chosen,
+                          {"timings_ms": c.timings_ms, "skipped": c.skipped, "threads": plan[n],
+                           "step_trial_ms": record}, opts)
     del alt
 
 

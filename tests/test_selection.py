@@ -275,13 +275,12 @@ def _mix_setup(monkeypatch, tmp_path, step_ms, cached=False, backend="auto"):
     spec = SimpleNamespace(name="rgb_encoder", sha256="0" * 64, variants=())
     manifest = SimpleNamespace(graph=lambda n: spec)
     monkeypatch.setattr(selection, "open_candidate", lambda m, s, cand, threads, opts: _FakeSession(cand))
-    monkeypatch.setattr(selection, "candidates", lambda *a, **k: [Candidate("onnxruntime"), Candidate("openvino")])
-    monkeypatch.setattr(selection, "has_dynamic_int8", lambda *a: False)
     monkeypatch.setattr(selection, "time_steps", lambda m, sets, opts: calls.append(len(sets)) or list(step_ms))
     ov = _FakeSession(Candidate("openvino"))
     sessions = {"rgb_encoder": ov, "branch_rot": _FakeSession(Candidate("onnxruntime"))}
     choices = {"rgb_encoder": Choice("rgb_encoder", Candidate("openvino"), {"onnxruntime": 0.8, "openvino": 0.6}, {},
-                                     cached, best_onnxruntime=None if cached else Candidate("onnxruntime")),
+                                     cached, best_onnxruntime=None if cached else Candidate("onnxruntime"),
+                                     cache_key=None if cached else "k" * 64),
                "branch_rot": Choice("branch_rot", Candidate("onnxruntime"), {}, {}, False)}
     opts = OdometerOptions(threads=2, graph_cache=str(tmp_path / "cache"), backend=backend)
     selection.check_backend_mix(manifest, sessions, choices, {"rgb_encoder": 1, "branch_rot": 1}, opts)
