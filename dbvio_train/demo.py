@@ -242,16 +242,18 @@ DEFAULT_DEPTH_SOURCE = {"car": "stereo", "mav": "rendered"}
 DEPTH_SOURCES = ("stereo", "rendered")
 
 
-def resolve_depth_source(preset: str, world: str, depth_source: str | None) -> str:
+def resolve_depth_source(preset: str, world: str, depth_source: str | None,
+                         wide_without: tuple[str, ...] = ()) -> str:
     """``--depth-source`` (None: the preset's default) for ``world``; the wide worlds bring their own
-    monocular-like depth, so only the default world takes one (:class:`ConfigError` otherwise)."""
+    monocular-like depth (``rendered`` with ``--wide-without depth``), so only the default world
+    takes one (:class:`ConfigError` otherwise)."""
     if depth_source is not None and depth_source not in DEPTH_SOURCES:
         raise ConfigError(f"depth_source must be one of {DEPTH_SOURCES}, got {depth_source!r}")
     if world != "default":
         if depth_source is not None:
             raise ConfigError(f"--world {world} brings its own depth (monocular-like); --depth-source "
                               f"{depth_source} is for the default world")
-        return "mono"
+        return "rendered" if "depth" in wide_without else "mono"
     return DEFAULT_DEPTH_SOURCE.get(preset, "rendered") if depth_source is None else depth_source
 
 
@@ -720,7 +722,7 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
     if (preset, bool(quick)) not in PLANS:
         raise ConfigError(f"preset must be 'car' or 'mav', got {preset!r}")
     plan = PLANS[(preset, bool(quick))]
-    depth_source = resolve_depth_source(preset, world, depth_source)
+    depth_source = resolve_depth_source(preset, world, depth_source, tuple(wide_without))
     if depth_source == "stereo":
         from dataclasses import replace
 
@@ -733,8 +735,6 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
 
     wide_without = tuple(sorted(set(wide_without)))
     check_world(world, wide_without)
-    if world in ("wide", "mixed"):
-        depth_source = "rendered" if "depth" in wide_without else "mono"
     with_ood = plan.ood_held_out > 0
     if with_ood:
         from dataclasses import replace

@@ -33,7 +33,7 @@ from dbvio_runtime.camera import read_euroc_camera
 from dbvio_runtime.errors import DataFormatError
 from dbvio_runtime.formats import imread_rgb as _imread_rgb
 from dbvio_runtime.formats import parse_floats, parse_ns, read_depth_file, read_rows, require_dir, require_file
-from dbvio_runtime.geometry import quat_wxyz_to_matrix, se3_from_rt, se3_inverse, so3_exp, so3_log
+from dbvio_runtime.geometry import quat_wxyz_to_matrix, se3_from_rt, so3_exp, so3_log
 
 from .sequence import Sequence
 
@@ -45,6 +45,16 @@ def _read_image_list(csv: Path) -> tuple[np.ndarray, list[Path]]:
     rows, lines = read_rows(csv, 2, delimiter=",")
     ts = parse_ns(csv, rows, lines)
     return ts, [csv.parent / "data" / r[1] for r in rows]
+
+
+def _files_at_frames(csv: Path, t_frames: np.ndarray, what: str) -> list[Path]:
+    """The files of an image-list ``data.csv`` at each frame timestamp (DataFormatError naming the first missing)."""
+    ts, files = _read_image_list(require_file(csv))
+    by_ts = dict(zip(ts.tolist(), files))
+    missing = [int(t) for t in t_frames if int(t) not in by_ts]
+    if missing:
+        raise DataFormatError(f"no {what} for frame timestamp {missing[0]} ns ({len(missing)} frames)", csv)
+    return [by_ts[int(t)] for t in t_frames]
 
 
 def interpolate_poses(t_query_ns: np.ndarray, t_ns: np.ndarray, T: np.ndarray) -> np.ndarray:
@@ -135,12 +145,7 @@ def load_euroc(seq_dir: str | Path, name: str | None = None, cache_images: bool 
     depth_files = None
     dep = mav / "depth0"
     if dep.is_dir():
-        d_ts, d_files = _read_image_list(require_file(dep / "data.csv"))
-        by_ts = dict(zip(d_ts.tolist(), d_files))
-        missing = [int(t) for t in t_frames if int(t) not in by_ts]
-        if missing:
-            raise DataFormatError(f"no depth for frame timestamp {missing[0]} ns ({len(missing)} frames)", dep / "data.csv")
-        depth_files = [by_ts[int(t)] for t in t_frames]
+        depth_files = _files_at_frames(dep / "data.csv", t_frames, "depth")
         depth_loader = lambda i: read_depth_file(depth_files[i], (h, w))  # noqa: E731
 
     seq = Sequence(
@@ -165,26 +170,22 @@ def load_euroc(seq_dir: str | Path, name: str | None = None, cache_images: bool 
     seq.segments = segments
     seq.dropped = dropped
     seq.depth_provenance = read_depth_manifest(dep) if depth_loader is not None else None
-    _attach_right_camera(seq, mav, t_frames, T_bc)
+    _attach_right_camera(seq, mav, t_frames)
     return seq
 
 
-def _attach_right_camera(seq: Sequence, mav: Path, t_frames: np.ndarray, T_bc: np.ndarray) -> None:
+def _attach_right_camera(seq: Sequence, mav: Path, t_frames: np.ndarray) -> None:
     """A stereo recording's ``cam1`` (when it has one): ``seq.load_right_rgb(i)``, ``seq.right_camera``
-    and ``seq.T_right_left`` (right camera <- left camera, from both ``T_BS``, as ``dbvio-run``'s
-    rig reads them), so a peer can compute the stereo depth the runtime computes."""
+    and ``seq.T_right_left`` (right camera <- left camera), read by ``dbvio-run``'s own
+    :func:`~dbvio_runtime.sequence_rig.euroc_rig`, so a peer computes the stereo depth the runtime computes."""
+    from dbvio_runtime.sequence_rig import euroc_rig
+
     cam1 = mav / "cam1"
     if not (cam1 / "data.csv").is_file():
         return
-    right_camera, T_b1 = read_euroc_camera(require_file(cam1 / "sensor.yaml", "sensor.yaml"),
-                                           mav / "imu0" / "sensor.yaml")
-    r_ts, r_files = _read_image_list(cam1 / "data.csv")
-    by_ts = dict(zip(r_ts.tolist(), r_files))
-    missing = [int(t) for t in t_frames if int(t) not in by_ts]
-    if missing:
-        raise DataFormatError(f"no right frame for frame timestamp {missing[0]} ns ({len(missing)} frames)",
-                              cam1 / "data.csv")
-    right_files = [by_ts[int(t)] for t in t_frames]
-    seq.right_camera = right_camera
-    seq.T_right_left = se3_inverse(T_b1) @ T_bc
+    rig = euroc_rig(mav)
+    if rig.right is None:
+        raise DataFormatError("a right camera's frames without its sensor.yaml", cam1 / "sensor.yaml")
+    right_files = _files_at_frames(cam1 / "data.csv", t_frames, "right frame")
+    seq.right_camera, seq.T_right_left = rig.right, rig.T_right_left
     seq.load_right_rgb = lambda i: _imread_rgb(right_files[i])
