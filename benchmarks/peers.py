@@ -51,13 +51,9 @@ def _specs(quick: bool, preset: str = "car"):
     return plan, tune_specs, test
 
 
-#: ``--depth stereo``: the car demo's stereo rig (KITTI's baseline)
-STEREO_BASELINE_M = 0.54
-
-
 def _make(plan, kw: dict, split: str, h: int, w: int, depth: str = "rendered"):
     from dbvio_train.data.synthetic import make_sequence
-    from dbvio_train.demo import _noise  # the demo's per-seed IMU bias: the same IMU the model and DR get
+    from dbvio_train.demo import STEREO_BASELINE_M, _noise  # the demo's per-seed IMU bias and stereo rig
 
     stereo = {"stereo_baseline_m": STEREO_BASELINE_M, "stereo_depth": True} if depth == "stereo" else {}
     return make_sequence(height=h, width=w, noise=_noise(kw["seed"], plan.acc_bias_m_s2),

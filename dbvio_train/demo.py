@@ -240,6 +240,16 @@ def _plan_specs(plan: DemoPlan, seed: int) -> list[tuple[str, dict[str, Any]]]:
 #: sensor without noise) until its translation is learned at all (README, the MAV demo).
 DEFAULT_DEPTH_SOURCE = {"car": "stereo", "mav": "rendered"}
 DEPTH_SOURCES = ("stereo", "rendered")
+#: the stereo rig of ``depth_source="stereo"`` (KITTI's baseline); the demo's peers and
+#: ``benchmarks/peers.py --depth stereo`` render the same one
+STEREO_BASELINE_M = 0.54
+
+
+def plan_for_depth(plan: DemoPlan, depth_source: str) -> DemoPlan:
+    """``plan`` with the right camera that ``depth_source`` needs (stereo), else unchanged."""
+    from dataclasses import replace
+
+    return replace(plan, stereo_baseline_m=STEREO_BASELINE_M) if depth_source == "stereo" else plan
 
 
 def resolve_depth_source(preset: str, world: str, depth_source: str | None,
@@ -723,10 +733,7 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
         raise ConfigError(f"preset must be 'car' or 'mav', got {preset!r}")
     plan = PLANS[(preset, bool(quick))]
     depth_source = resolve_depth_source(preset, world, depth_source, tuple(wide_without))
-    if depth_source == "stereo":
-        from dataclasses import replace
-
-        plan = replace(plan, stereo_baseline_m=0.54)
+    plan = plan_for_depth(plan, depth_source)
     if budget_s is None or budget_s >= 0:
         from dataclasses import replace
 

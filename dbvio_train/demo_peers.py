@@ -68,9 +68,7 @@ def run_peers(out: str | Path, quick: bool = False, seed: int = 0, preset: str =
 
     out = Path(out)
     results = json.loads((out / "results.json").read_text())
-    plan = _plan(demo, quick, preset)
-    if results.get("depth_source", "rendered") == "stereo":
-        plan = dataclasses.replace(plan, stereo_baseline_m=0.54)
+    plan = demo.plan_for_depth(_plan(demo, quick, preset), results.get("depth_source", "rendered"))
     t0 = time.perf_counter()
     world = results.get("world", {})
     train_seqs, test_seqs = demo.make_datasets(plan, seed, progress, world.get("name", "default"),
