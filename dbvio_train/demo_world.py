@@ -1,8 +1,11 @@
 """``dbvio-demo --world default|wide``: which synthetic world the demo trains and is held out on.
 
 ``default`` is the first demo's world (legacy materials, the pinhole training camera rendered
-directly, exact rendered depth, the plan's IMU); its data stay bit-identical
-(:func:`dataset_digest`, recorded in results.json, is pinned by a test).
+directly, exact rendered depth, the plan's IMU); its data stay the same: a test compares the quick
+plans' :func:`world_fingerprint` with one recorded in ``tests/data``.  :func:`dataset_digest`
+(SHA-256, recorded in results.json) names a run's data exactly, but only on one machine: OpenBLAS
+picks its float64 kernels by CPU (SkylakeX on Intel AVX-512, Zen on AMD), and their rounding
+reaches the poses, the IMU and the depth in the last bits.
 
 ``wide`` draws every sequence from the wider world of issue 17, so that the model does not learn
 the clean world's shortcuts:
@@ -147,7 +150,11 @@ def world_settings(world: str, specs: list[tuple[str, dict[str, Any]]],
 
 
 def dataset_digest(seqs: list) -> str:
-    """SHA-256 over every sequence's name, times, poses, IMU, frames and depth (rendered on demand)."""
+    """SHA-256 over every sequence's name, times, poses, IMU, frames and depth (rendered on demand).
+
+    Bit-exact, so it differs between CPU kinds (the module docstring says why): compare data across
+    machines with :func:`world_fingerprint` and :func:`fingerprint_mismatches`.
+    """
     h = hashlib.sha256()
     for seq in seqs:
         h.update(seq.name.encode())
@@ -157,3 +164,61 @@ def dataset_digest(seqs: list) -> str:
             h.update(np.ascontiguousarray(seq.load_rgb(i)).tobytes())
             h.update(np.ascontiguousarray(seq.load_depth(i)).tobytes())
     return h.hexdigest()
+
+
+#: side of the square pixel blocks whose means stand for the frames in :func:`world_fingerprint`
+FINGERPRINT_BLOCK_PX = 8
+
+#: (relative, absolute) tolerance per fingerprint field: float64 rounding of other BLAS kernels
+#: moves poses and IMU by ~1e-15 and depth by a float32 ulp; a changed world (another texture,
+#: trajectory, noise draw or IMU model) moves them by orders of magnitude more
+FINGERPRINT_TOLERANCE = {"times_s": (0.0, 0.0), "T_world_cam": (1e-9, 1e-9), "imu": (1e-9, 1e-9),
+                         "rgb_blocks": (0.0, 0.5), "depth_blocks": (1e-5, 1e-6)}
+
+
+def _block_means(img: np.ndarray, block: int) -> np.ndarray:
+    h, w = img.shape[0] // block * block, img.shape[1] // block * block
+    a = np.asarray(img[:h, :w], dtype=np.float64)
+    return a.reshape(h // block, block, w // block, block, *a.shape[2:]).mean(axis=(1, 3)).astype(np.float32)
+
+
+def world_fingerprint(seqs: list, block: int = FINGERPRINT_BLOCK_PX) -> dict[str, np.ndarray]:
+    """A compact record of synthetic data that survives another CPU's rounding.
+
+    Why: :func:`dataset_digest` is bit-exact, and bit-exact data are a property of the machine as
+    well as of the code.  This keeps times, poses and IMU whole, and the frames and depth maps as
+    means over ``block``-pixel squares, so that ``fingerprint_mismatches`` can tell a changed
+    world from a CPU's last-bit differences.  Keys are ``<field>/<sequence index>``.
+    """
+    out: dict[str, np.ndarray] = {}
+    for k, seq in enumerate(seqs):
+        out[f"name/{k}"] = np.array(seq.name)
+        for field in ("times_s", "T_world_cam", "imu"):
+            out[f"{field}/{k}"] = np.asarray(getattr(seq, field))
+        n = len(seq.times_s)
+        out[f"rgb_blocks/{k}"] = np.stack([_block_means(seq.load_rgb(i), block) for i in range(n)])
+        out[f"depth_blocks/{k}"] = np.stack([_block_means(seq.load_depth(i), block) for i in range(n)])
+    return out
+
+
+def fingerprint_mismatches(reference: dict[str, np.ndarray], got: dict[str, np.ndarray]) -> list[str]:
+    """What differs between two :func:`world_fingerprint` records beyond :data:`FINGERPRINT_TOLERANCE`."""
+    problems = [f"{key}: missing" for key in sorted(set(reference) - set(got))]
+    problems += [f"{key}: not in the reference" for key in sorted(set(got) - set(reference))]
+    for key in sorted(set(reference) & set(got)):
+        ref, new = np.asarray(reference[key]), np.asarray(got[key])
+        field = key.split("/")[0]
+        if field == "name":
+            if str(ref) != str(new):
+                problems.append(f"{key}: {str(new)!r} != {str(ref)!r}")
+            continue
+        if ref.shape != new.shape:
+            problems.append(f"{key}: shape {new.shape} != {ref.shape}")
+            continue
+        rtol, atol = FINGERPRINT_TOLERANCE[field]
+        diff = np.abs(new.astype(np.float64) - ref.astype(np.float64))
+        bad = diff > atol + rtol * np.abs(ref.astype(np.float64))
+        if bad.any():
+            problems.append(f"{key}: {int(bad.sum())} of {bad.size} values differ, max |diff| {diff.max():.3g} "
+                            f"(tolerance rtol {rtol:g}, atol {atol:g})")
+    return problems

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
+import numpy as np
 import pytest
 
 
@@ -144,19 +146,52 @@ def test_quick_mav_demo_end_to_end(tmp_path):
     assert (out / "plots" / f"{seq}_top_view.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-#: dataset_digest of the quick plans' default-world data (training + held-out), recorded before
-#: --world existed: the default world must stay bit-identical
-QUICK_DEFAULT_DIGESTS = {"car": "421a0ef7d9d645a7ccb57cc65a7c18b0b887a197ab1151dca6e894957079c0c2",
-                         "mav": "841ad4414c65fffa8aa8e86c20d71d987829b302e525235ca49f41510d67ed0d"}
+#: the quick plans' default-world data (training + held-out) as :func:`world_fingerprint` records
+#: them (``tests/data/make_world_fingerprints.py``): the default world must stay what it was when
+#: ``--world`` was added (those files hold the data whose SHA-256 digest was pinned then)
+WORLD_FINGERPRINTS = Path(__file__).resolve().parent / "data"
 
 
 @pytest.mark.parametrize("preset", ["car", "mav"])
 def test_default_world_data_unchanged(preset):
     from dbvio_train import demo
-    from dbvio_train.demo_world import dataset_digest
+    from dbvio_train.demo_world import fingerprint_mismatches, world_fingerprint
 
     train_seqs, test_seqs = demo.make_datasets(demo.PLANS[(preset, True)], 0, progress=False, world="default")
-    assert dataset_digest(train_seqs + test_seqs) == QUICK_DEFAULT_DIGESTS[preset]
+    with np.load(WORLD_FINGERPRINTS / f"default_world_quick_{preset}.npz") as f:
+        reference = dict(f)
+    assert fingerprint_mismatches(reference, world_fingerprint(train_seqs + test_seqs)) == []
+
+
+def test_world_fingerprint_tells_a_changed_world_from_rounding():
+    """Another seed, a 1 mm shift of the poses or a changed frame are mismatches; last-bit noise
+    (what another CPU's BLAS kernels produce) is not."""
+    from dbvio_train.data.synthetic.world import make_sequence
+    from dbvio_train.demo_world import fingerprint_mismatches, world_fingerprint
+
+    seq = make_sequence("car", seconds=1.0, height=32, width=64, seed=0)
+    ref = world_fingerprint([seq])
+    assert fingerprint_mismatches(ref, world_fingerprint([seq])) == []
+    other = world_fingerprint([make_sequence("car", seconds=1.0, height=32, width=64, seed=1)])
+    assert len(fingerprint_mismatches(ref, other)) >= 4
+
+    def perturbed(key, delta):
+        got = dict(ref)
+        got[key] = got[key] + delta
+        return fingerprint_mismatches(ref, got)
+
+    rng = np.random.default_rng(0)
+    poses = np.zeros_like(ref["T_world_cam/0"])
+    poses[:, :3, 3] = 1e-3
+    assert [p.split(":")[0] for p in perturbed("T_world_cam/0", poses)] == ["T_world_cam/0"]
+    frame = np.zeros_like(ref["rgb_blocks/0"])
+    frame[3, 1, 2, 0] = 1.0  # one 8-pixel block of one frame, one gray level brighter on average
+    assert [p.split(":")[0] for p in perturbed("rgb_blocks/0", frame)] == ["rgb_blocks/0"]
+    assert perturbed("imu/0", 1e-12 * rng.standard_normal(ref["imu/0"].shape)) == []
+    depth = ref["depth_blocks/0"]
+    assert perturbed("depth_blocks/0", (np.spacing(depth) * rng.integers(-2, 3, depth.shape)).astype(depth.dtype)) == []
+    del ref["imu/0"]
+    assert fingerprint_mismatches(ref, world_fingerprint([seq])) == ["imu/0: not in the reference"]
 
 
 def test_wide_world_specs():
