@@ -12,17 +12,23 @@ The steps are fixed at those of the recorded default run (``docs/demo_mav_result
 steps per epoch so the learning-rate schedules keep their shape) and the wall-clock budget is off,
 since at 4x the pixels the encoders cost ~4x per step and a 900 s budget would cut the comparison.
 
-    python benchmarks/mav_hires_demo.py OUT [quick]
+    python benchmarks/mav_hires_demo.py OUT [--quick] [--scale 2]
 
-Recorded: ``docs/demo_mav_hires_results.json``.
+``--scale 1`` is the same fixed-step run at the default 64 x 128, the same-machine baseline.
+Recorded: ``docs/demo_mav_hires_results.json`` (and ``docs/demo_mav_fixed_steps_results.json``).
 """
+import argparse
 import sys
 from dataclasses import replace
 
 import dbvio_train.train.config as config
 from dbvio_train import demo
 
-HEIGHT, WIDTH = 128, 256
+ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+ap.add_argument("out")
+ap.add_argument("--quick", action="store_true")
+ap.add_argument("--scale", type=int, default=2, help="input size over the default 64 x 128")
+args = ap.parse_args()
 #: steps run per stage in the recorded default MAV run (results.json ``steps_per_stage``)
 STEPS = {"frontend": 882, "dual": 483, "age": 483}
 
@@ -31,16 +37,15 @@ _load = config.load_config
 
 def load_hires(path):
     cfg = _load(path)
-    quick = "quick" in str(path)
-    stages = tuple(s if quick or s.name not in STEPS else
+    stages = tuple(s if args.quick or s.name not in STEPS else
                    replace(s, steps_per_epoch=max(1, round(STEPS[s.name] / s.epochs))) for s in cfg.stages)
-    return replace(cfg, model={**cfg.model, "height": HEIGHT // (2 if quick else 1), "width": WIDTH // (2 if quick else 1)},
+    height, width = (32, 64) if args.quick else (64, 128)
+    return replace(cfg, model={**cfg.model, "height": height * args.scale, "width": width * args.scale},
                    stages=stages)
 
 
 config.load_config = load_hires
-QUICK = len(sys.argv) > 2 and sys.argv[2] == "quick"
-key = ("mav", QUICK)
+key = ("mav", args.quick)
 plan = demo.PLANS[key]
-demo.PLANS[key] = replace(plan, height=plan.height * 2, width=plan.width * 2)
-demo.run_demo(sys.argv[1], preset="mav", quick=QUICK, budget_s=None, progress=False, argv=sys.argv)
+demo.PLANS[key] = replace(plan, height=plan.height * args.scale, width=plan.width * args.scale)
+demo.run_demo(args.out, preset="mav", quick=args.quick, budget_s=None, progress=False, argv=sys.argv)
