@@ -16,7 +16,9 @@ since at 4x the pixels the encoders cost ~4x per step and a 900 s budget would c
 
 ``--scale 1`` is the same fixed-step run at the default 64 x 128, the same-machine baseline.
 ``--width-mult W`` sets the encoders' channel multiplier (the small config's 0.25; 0.5 is 4x their
-FLOPs): the next suspect, the encoder's capacity.
+FLOPs): the next suspect, the encoder's capacity.  ``--seq-len N`` trains on windows of N frames (the
+config's 6): the LSTMs start every training window from a zero state, so a longer window is more
+steps in which they can carry a velocity.
 Recorded: ``docs/demo_mav_hires_results.json`` (and ``docs/demo_mav_fixed_steps_results.json``).
 """
 import argparse
@@ -31,6 +33,7 @@ ap.add_argument("out")
 ap.add_argument("--quick", action="store_true")
 ap.add_argument("--scale", type=int, default=2, help="input size over the default 64 x 128")
 ap.add_argument("--width-mult", type=float, default=None, help="encoder channel multiplier (default: the config's)")
+ap.add_argument("--seq-len", type=int, default=None, help="training window length (default: the config's)")
 args = ap.parse_args()
 #: steps run per stage in the recorded default MAV run (results.json ``steps_per_stage``)
 STEPS = {"frontend": 882, "dual": 483, "age": 483}
@@ -44,7 +47,8 @@ def load_hires(path):
                    replace(s, steps_per_epoch=max(1, round(STEPS[s.name] / s.epochs))) for s in cfg.stages)
     height, width = (32, 64) if args.quick else (64, 128)
     wm = {} if args.width_mult is None else {"width_mult": args.width_mult}
-    return replace(cfg, model={**cfg.model, "height": height * args.scale, "width": width * args.scale, **wm},
+    window = {} if args.seq_len is None else {"seq_len": args.seq_len}
+    return replace(cfg, **window, model={**cfg.model, "height": height * args.scale, "width": width * args.scale, **wm},
                    stages=stages)
 
 
