@@ -18,7 +18,9 @@ since at 4x the pixels the encoders cost ~4x per step and a 900 s budget would c
 ``--width-mult W`` sets the encoders' channel multiplier (the small config's 0.25; 0.5 is 4x their
 FLOPs): the next suspect, the encoder's capacity.  ``--seq-len N`` trains on windows of N frames (the
 config's 6): the LSTMs start every training window from a zero state, so a longer window is more
-steps in which they can carry a velocity.
+steps in which they can carry a velocity.  ``--clean-imu`` drops the drawn ADIS16448 unit (turn-on
+biases of ~0.35 m/s^2 and ~0.016 rad/s, scale, misalignment, vibration, clock shift) from every
+sequence, leaving the noise densities: whether the IMU's errors are what hides the translation.
 Recorded: ``docs/demo_mav_hires_results.json`` (and ``docs/demo_mav_fixed_steps_results.json``).
 """
 import argparse
@@ -34,6 +36,7 @@ ap.add_argument("--quick", action="store_true")
 ap.add_argument("--scale", type=int, default=2, help="input size over the default 64 x 128")
 ap.add_argument("--width-mult", type=float, default=None, help="encoder channel multiplier (default: the config's)")
 ap.add_argument("--seq-len", type=int, default=None, help="training window length (default: the config's)")
+ap.add_argument("--clean-imu", action="store_true", help="no drawn IMU unit errors (noise densities only)")
 args = ap.parse_args()
 #: steps run per stage in the recorded default MAV run (results.json ``steps_per_stage``)
 STEPS = {"frontend": 882, "dual": 483, "age": 483}
@@ -53,6 +56,13 @@ def load_hires(path):
 
 
 config.load_config = load_hires
+if args.clean_imu:
+    _specs = demo._mav_specs
+
+    def clean_specs(plan, seed):
+        return [(split, {k: v for k, v in kw.items() if k != "imu_errors"}) for split, kw in _specs(plan, seed)]
+
+    demo._mav_specs = clean_specs
 key = ("mav", args.quick)
 plan = demo.PLANS[key]
 demo.PLANS[key] = replace(plan, height=plan.height * args.scale, width=plan.width * args.scale)
