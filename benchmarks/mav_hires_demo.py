@@ -1,4 +1,5 @@
-"""Experiment (issue 17, MAV translation): the MAV demo at twice the input resolution (128 x 256).
+"""Experiment (issue 17, MAV translation): the MAV demo at fixed steps, one factor changed (by default
+the input resolution, doubled to 128 x 256).
 
 Why: at 64 x 128 and 20 Hz a MAV step moves the image ~0.6 px by translation (1.6 px by rotation),
 and the network's step lengths barely correlate with the true ones (0.37-0.43 in every MAV run).
@@ -12,7 +13,7 @@ The steps are fixed at those of the recorded default run (``docs/demo_mav_result
 steps per epoch so the learning-rate schedules keep their shape) and the wall-clock budget is off,
 since at 4x the pixels the encoders cost ~4x per step and a 900 s budget would cut the comparison.
 
-    python benchmarks/mav_hires_demo.py OUT [--quick] [--scale 2]
+    python benchmarks/mav_hires_demo.py OUT [--quick] [--scale 2] [--width-mult W] [--seq-len N] [--clean-imu]
 
 ``--scale 1`` is the same fixed-step run at the default 64 x 128, the same-machine baseline.
 ``--width-mult W`` sets the encoders' channel multiplier (the small config's 0.25; 0.5 is 4x their
@@ -21,7 +22,8 @@ config's 6): the LSTMs start every training window from a zero state, so a longe
 steps in which they can carry a velocity.  ``--clean-imu`` drops the drawn ADIS16448 unit (turn-on
 biases of ~0.35 m/s^2 and ~0.016 rad/s, scale, misalignment, vibration, clock shift) from every
 sequence, leaving the noise densities: whether the IMU's errors are what hides the translation.
-Recorded: ``docs/demo_mav_hires_results.json`` (and ``docs/demo_mav_fixed_steps_results.json``).
+Recorded (README, the MAV section): ``docs/demo_mav_{hires,fixed_steps,width05,seq12,clean_imu}_results.json``
+(``--scale 2``; ``--scale 1``; ``--scale 1`` with ``--width-mult 0.5``, ``--seq-len 12``, ``--clean-imu``).
 """
 import argparse
 import sys

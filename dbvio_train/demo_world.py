@@ -169,8 +169,9 @@ def dataset_digest(seqs: list) -> str:
 #: side of the square pixel blocks whose means stand for the frames in :func:`world_fingerprint`
 FINGERPRINT_BLOCK_PX = 8
 
-#: (relative, absolute) tolerance per fingerprint field: float64 rounding of other BLAS kernels
-#: moves poses and IMU by ~1e-15 and depth by a float32 ulp; a changed world (another texture,
+#: (relative, absolute) tolerance per fingerprint field.  Measured between OpenBLAS's SkylakeX, Zen
+#: and Haswell kernels on the quick plans: poses differ by <= 2e-14, the IMU by <= 6e-12 (m/s^2, rad/s),
+#: depth by <= 2e-6 m (1.2e-7 relative), frames not at all; a changed world (another texture,
 #: trajectory, noise draw or IMU model) moves them by orders of magnitude more
 FINGERPRINT_TOLERANCE = {"times_s": (0.0, 0.0), "T_world_cam": (1e-9, 1e-9), "imu": (1e-9, 1e-9),
                          "rgb_blocks": (0.0, 0.5), "depth_blocks": (1e-5, 1e-6)}
@@ -216,8 +217,9 @@ def fingerprint_mismatches(reference: dict[str, np.ndarray], got: dict[str, np.n
             problems.append(f"{key}: shape {new.shape} != {ref.shape}")
             continue
         rtol, atol = FINGERPRINT_TOLERANCE[field]
-        diff = np.abs(new.astype(np.float64) - ref.astype(np.float64))
-        bad = diff > atol + rtol * np.abs(ref.astype(np.float64))
+        ref64 = ref.astype(np.float64)
+        diff = np.abs(new.astype(np.float64) - ref64)
+        bad = diff > atol + rtol * np.abs(ref64)
         if bad.any():
             problems.append(f"{key}: {int(bad.sum())} of {bad.size} values differ, max |diff| {diff.max():.3g} "
                             f"(tolerance rtol {rtol:g}, atol {atol:g})")
