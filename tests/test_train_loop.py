@@ -144,6 +144,9 @@ def test_predict_sequence_carries_state_and_is_window_independent(straight, sequ
         for a in range(0, len(seq) - 1, 3)])
     assert reset.shape == pairwise.shape
     assert not np.allclose(reset[3:], pairwise[3:], atol=1e-6)
+    # carry_state=False is that reset: every window of 3 pairs from a zero state
+    np.testing.assert_allclose(predict_relative_poses(model, seq, window=3, carry_state=False), reset,
+                               rtol=1e-5, atol=1e-6)
 
 
 class _Slice:

@@ -36,10 +36,12 @@ from dbvio_train.errors import DBVIO_ERRORS
 
 @torch.no_grad()
 def predict_relative_poses(model, sequence, decoder: str | None = None, window: int = 32,
-                           cache_dir: str | Path | None = None) -> NDArray[np.float64]:
+                           cache_dir: str | Path | None = None, carry_state: bool = True) -> NDArray[np.float64]:
     """``(N-1, 6)`` predicted ``[rotvec rad, trans m]`` for every frame pair, state carried throughout.
 
     ``cache_dir``: the training run's frame cache (``data.cache_dir``), reused instead of decoding again.
+    ``carry_state=False``: every window of ``window`` pairs starts from a zero state, as a training
+    window does (a diagnostic of what the carried state adds; the runtime always carries it).
     """
     from dbvio_train.data.windows import VioWindowDataset
 
@@ -64,7 +66,7 @@ def predict_relative_poses(model, sequence, decoder: str | None = None, window: 
             imu = torch.cat([it["imu"] for it in items])[None].to(dev)
             phi = torch.cat([it["phi"] for it in items])[None].to(dev)
             poses, state = model(rgb, depth if cfg.use_dgf else None, imu, phi if cfg.needs_phi else None,
-                                 state=state, decoder=decoder)
+                                 state=state if carry_state else None, decoder=decoder)
             out.append(poses[0].double().cpu().numpy())
     finally:
         model.train(was_training)
