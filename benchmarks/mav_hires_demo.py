@@ -19,11 +19,17 @@ since at 4x the pixels the encoders cost ~4x per step and a 900 s budget would c
 ``--width-mult W`` sets the encoders' channel multiplier (the small config's 0.25; 0.5 is 4x their
 FLOPs): the next suspect, the encoder's capacity.  ``--seq-len N`` trains on windows of N frames (the
 config's 6): the LSTMs start every training window from a zero state, so a longer window is more
-steps in which they can carry a velocity.  ``--clean-imu`` drops the drawn ADIS16448 unit (turn-on
+steps in which they can carry a velocity.  ``--steps-mult M``: every stage runs M times the recorded steps (training length alone).
+``--prior-frontend``: the front-end is trained (stage 1) under the dual decoder with AGE on, so
+the AGE rotation prior carries the rotation from the first step and the front-end's gradient is the
+translation's (by default stage 1 runs the single LSTM without the prior, and with alpha = 100 its
+loss is ~30x the rotation's: the front-end learns rotation); the later stages keep AGE on.
+``--clean-imu`` drops the drawn ADIS16448 unit (turn-on
 biases of ~0.35 m/s^2 and ~0.016 rad/s, scale, misalignment, vibration, clock shift) from every
 sequence, leaving the noise densities: whether the IMU's errors are what hides the translation.
-Recorded (README, the MAV section): ``docs/demo_mav_{hires,fixed_steps,width05,seq12,clean_imu}_results.json``
-(``--scale 2``; ``--scale 1``; ``--scale 1`` with ``--width-mult 0.5``, ``--seq-len 12``, ``--clean-imu``).
+Recorded (README, the MAV section): ``docs/demo_mav_{hires,fixed_steps,width05,seq12,clean_imu,
+prior_frontend,steps3x}_results.json`` (``--scale 2``; ``--scale 1``; ``--scale 1`` with ``--width-mult 0.5``,
+``--seq-len 12``, ``--clean-imu``, ``--prior-frontend``, ``--steps-mult 3``).
 """
 import argparse
 import sys
@@ -39,6 +45,9 @@ ap.add_argument("--scale", type=int, default=2, help="input size over the defaul
 ap.add_argument("--width-mult", type=float, default=None, help="encoder channel multiplier (default: the config's)")
 ap.add_argument("--seq-len", type=int, default=None, help="training window length (default: the config's)")
 ap.add_argument("--clean-imu", action="store_true", help="no drawn IMU unit errors (noise densities only)")
+ap.add_argument("--steps-mult", type=float, default=1.0, help="every stage's fixed steps times this")
+ap.add_argument("--prior-frontend", action="store_true",
+                help="stage 1 trains the front-end under the dual decoder with AGE and its rotation prior")
 args = ap.parse_args()
 #: steps run per stage in the recorded default MAV run (results.json ``steps_per_stage``)
 STEPS = {"frontend": 882, "dual": 483, "age": 483}
@@ -49,10 +58,13 @@ _load = config.load_config
 def load_hires(path):
     cfg = _load(path)
     stages = tuple(s if args.quick or s.name not in STEPS else
-                   replace(s, steps_per_epoch=max(1, round(STEPS[s.name] / s.epochs))) for s in cfg.stages)
+                   replace(s, steps_per_epoch=max(1, round(args.steps_mult * STEPS[s.name] / s.epochs))) for s in cfg.stages)
     height, width = (32, 64) if args.quick else (64, 128)
     wm = {} if args.width_mult is None else {"width_mult": args.width_mult}
     window = {} if args.seq_len is None else {"seq_len": args.seq_len}
+    if args.prior_frontend:
+        stages = tuple(replace(s, decoder="dual", use_age=True, lambda1=0.2, lambda2=16.0) if s.name == "frontend"
+                       else replace(s, use_age=True) for s in stages)
     return replace(cfg, **window, model={**cfg.model, "height": height * args.scale, "width": width * args.scale, **wm},
                    stages=stages)
 
