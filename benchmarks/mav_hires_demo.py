@@ -19,7 +19,10 @@ since at 4x the pixels the encoders cost ~4x per step and a 900 s budget would c
 ``--width-mult W`` sets the encoders' channel multiplier (the small config's 0.25; 0.5 is 4x their
 FLOPs): the next suspect, the encoder's capacity.  ``--seq-len N`` trains on windows of N frames (the
 config's 6): the LSTMs start every training window from a zero state, so a longer window is more
-steps in which they can carry a velocity.  ``--steps-mult M``: every stage runs M times the recorded steps (training length alone).
+steps in which they can carry a velocity.  ``--batch-size B`` with ``--seq-len``: long windows at about the same frame pairs per step
+(``--seq-len 24 --batch-size 2``: 46 pairs a step against the config's 8 x 5 = 40), so the LSTMs
+learn to carry a velocity over 23 steps at the same compute.
+``--steps-mult M``: every stage runs M times the recorded steps (training length alone).
 ``--prior-frontend``: the front-end is trained (stage 1) under the dual decoder with AGE on, so
 the AGE rotation prior carries the rotation from the first step and the front-end's gradient is the
 translation's (by default stage 1 runs the single LSTM without the prior, and with alpha = 100 its
@@ -45,6 +48,7 @@ ap.add_argument("--scale", type=int, default=2, help="input size over the defaul
 ap.add_argument("--width-mult", type=float, default=None, help="encoder channel multiplier (default: the config's)")
 ap.add_argument("--seq-len", type=int, default=None, help="training window length (default: the config's)")
 ap.add_argument("--clean-imu", action="store_true", help="no drawn IMU unit errors (noise densities only)")
+ap.add_argument("--batch-size", type=int, default=None, help="windows per batch (default: the config's)")
 ap.add_argument("--steps-mult", type=float, default=1.0, help="every stage's fixed steps times this")
 ap.add_argument("--prior-frontend", action="store_true",
                 help="stage 1 trains the front-end under the dual decoder with AGE and its rotation prior")
@@ -62,6 +66,8 @@ def load_hires(path):
     height, width = (32, 64) if args.quick else (64, 128)
     wm = {} if args.width_mult is None else {"width_mult": args.width_mult}
     window = {} if args.seq_len is None else {"seq_len": args.seq_len}
+    if args.batch_size is not None:
+        window["batch_size"] = args.batch_size
     if args.prior_frontend:
         stages = tuple(replace(s, decoder="dual", use_age=True, lambda1=0.2, lambda2=16.0) if s.name == "frontend"
                        else replace(s, use_age=True) for s in stages)
