@@ -123,25 +123,21 @@ def check_warp(seq) -> dict:
     return {k: float(np.mean(v)) for k, v in out.items()}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("out")
-    ap.add_argument("--no-warp", action="store_true")
-    ap.add_argument("--quick", action="store_true")
-    args = ap.parse_args()
-    out = Path(args.out)
+def run_probe(out: Path, install=None, quick: bool = False, extra: dict | None = None) -> dict:
+    """Train the default MAV demo's model (fixed steps) with ``install()`` applied first (a patch of the
+    model: the probe) and score it in torch; writes and returns ``out/results.json``."""
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(2)
     t0 = time.perf_counter()
-    plan = demo.PLANS[("mav", args.quick)]
+    plan = demo.PLANS[("mav", quick)]
     train_seqs, test_seqs = demo.make_datasets(plan, 0, progress=False)
     t_data = time.perf_counter() - t0
-    res: dict = {"warp": not args.no_warp, "commit": None, "warp_check": check_warp(test_seqs[0])}
+    res: dict = {**(extra or {}), "commit": None, "warp_check": check_warp(test_seqs[0])}
     print("warp check (mean |prev - cur| over the valid pixels):", res["warp_check"], flush=True)
-    if not args.no_warp:
-        install_warp(train_seqs[0].K)
+    if install is not None:
+        install(train_seqs)
     cfg = load_config(demo.REPO_CONFIGS / plan.config)
-    if not args.quick:
+    if not quick:
         cfg = replace(cfg, stages=tuple(replace(s, steps_per_epoch=max(1, round(STEPS[s.name] / s.epochs)))
                                         for s in cfg.stages))
     t = time.perf_counter()
@@ -172,6 +168,17 @@ def main() -> None:
     res["timings_s"] = {"data": t_data, "train": t_train, "total": time.perf_counter() - t0}
     print("held-out mean", json.dumps(res["held_out_mean"]), flush=True)
     (out / "results.json").write_text(json.dumps(res, indent=1))
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("out")
+    ap.add_argument("--no-warp", action="store_true")
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args()
+    run_probe(Path(args.out), None if args.no_warp else (lambda seqs: install_warp(seqs[0].K)), args.quick,
+              {"warp": not args.no_warp})
 
 
 if __name__ == "__main__":

@@ -26,13 +26,15 @@ learn to carry a velocity over 23 steps at the same compute.
 ``--prior-frontend``: the front-end is trained (stage 1) under the dual decoder with AGE on, so
 the AGE rotation prior carries the rotation from the first step and the front-end's gradient is the
 translation's (by default stage 1 runs the single LSTM without the prior, and with alpha = 100 its
-loss is ~30x the rotation's: the front-end learns rotation); the later stages keep AGE on.
+pose loss ends ~10x the AGE stage's, where the prior carries the rotation: the front-end learns
+rotation first); the later stages keep AGE on.
 ``--clean-imu`` drops the drawn ADIS16448 unit (turn-on
 biases of ~0.35 m/s^2 and ~0.016 rad/s, scale, misalignment, vibration, clock shift) from every
 sequence, leaving the noise densities: whether the IMU's errors are what hides the translation.
 Recorded (README, the MAV section): ``docs/demo_mav_{hires,fixed_steps,width05,seq12,clean_imu,
-prior_frontend,steps3x}_results.json`` (``--scale 2``; ``--scale 1``; ``--scale 1`` with ``--width-mult 0.5``,
-``--seq-len 12``, ``--clean-imu``, ``--prior-frontend``, ``--steps-mult 3``).
+prior_frontend,steps3x,seq24_batch2}_results.json`` (``--scale 2``; ``--scale 1``; ``--scale 1`` with
+``--width-mult 0.5``, ``--seq-len 12``, ``--clean-imu``, ``--prior-frontend``, ``--steps-mult 3``,
+``--seq-len 24 --batch-size 2``).
 """
 import argparse
 import sys
