@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from mav_fit import scores  # noqa: E402
+from mav_fit import RECORDED_STEPS, scores  # noqa: E402
 
 from dbvio_runtime.geometry import accumulate_poses, se3_exp_rt  # noqa: E402
 from dbvio_train import demo  # noqa: E402
@@ -42,8 +42,14 @@ from dbvio_train.train.config import load_config  # noqa: E402
 from dbvio_train.train.evaluate import predict_relative_poses  # noqa: E402
 from dbvio_train.train.loop import train  # noqa: E402
 
-STEPS = {"frontend": 882, "dual": 483, "age": 483}
 _REAL_PHI: list = [None]  # the batch's true phi while a training step runs
+
+
+def pair_rotation(phi: torch.Tensor) -> torch.Tensor:
+    """``phi (..., k+1, 3)`` AGE attitudes of a pair's IMU window -> ``(..., 3, 3)`` the pair's relative rotation
+    (:meth:`DBVIO.rotation_prior`, as a matrix)."""
+    flat = phi.float().reshape(-1, *phi.shape[-2:])
+    return so3_exp(DBVIO.window_attitude(flat[:, [0, -1]])[:, -1]).reshape(*phi.shape[:-2], 3, 3)
 
 
 def homography_grid(K: torch.Tensor, R: torch.Tensor, h: int, w: int) -> torch.Tensor:
@@ -70,9 +76,7 @@ def install_warp(K: np.ndarray) -> None:
     def forward(self, rgb, depth, imu, phi, state=None, decoder=None, return_logvar=False):
         src = _REAL_PHI[0] if _REAL_PHI[0] is not None else phi
         with torch.autocast(device_type=rgb.device.type, enabled=False):
-            p = src.float()
-            rel = DBVIO.window_attitude(p.reshape(-1, *p.shape[2:])[:, [0, -1]])[:, -1]  # (B*(L-1), 3)
-            self._derot = so3_exp(rel).reshape(p.shape[0], p.shape[1], 3, 3)
+            self._derot = pair_rotation(src)  # (B, L-1, 3, 3)
         self._derot_i = 0
         return orig_forward(self, rgb, depth, imu, phi, state=state, decoder=decoder, return_logvar=return_logvar)
 
@@ -112,7 +116,7 @@ def check_warp(seq) -> dict:
     for i in range(50, len(seq.times_s) - 1, 25):
         a = torch.as_tensor(preprocess_rgb(seq.load_rgb(i), *seq.image_size))[None]
         b = torch.as_tensor(preprocess_rgb(seq.load_rgb(i + 1), *seq.image_size))[None]
-        R = so3_exp(DBVIO.window_attitude(phi[i:i + 1][:, [0, -1]])[:, -1])
+        R = pair_rotation(phi[i:i + 1])
         h, w = a.shape[-2:]
         K = torch.as_tensor(seq.K, dtype=torch.float32)
         for key, RR in (("warp", R), ("warp_transposed", R.transpose(-1, -2))):
@@ -138,7 +142,7 @@ def run_probe(out: Path, install=None, quick: bool = False, extra: dict | None =
         install(train_seqs)
     cfg = load_config(demo.REPO_CONFIGS / plan.config)
     if not quick:
-        cfg = replace(cfg, stages=tuple(replace(s, steps_per_epoch=max(1, round(STEPS[s.name] / s.epochs)))
+        cfg = replace(cfg, stages=tuple(replace(s, steps_per_epoch=max(1, round(RECORDED_STEPS[s.name] / s.epochs)))
                                         for s in cfg.stages))
     t = time.perf_counter()
     result = train(cfg, out / "train", train_sequences=train_seqs, progress=False)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -28,6 +29,12 @@ from dbvio_train.demo import MAV_FULL, _render, dataset_specs
 from dbvio_train.eval.per_step import rotation_per_step, translation_per_step
 from dbvio_train.train.checkpoint import load_checkpoint
 from dbvio_train.train.evaluate import predict_relative_poses
+
+
+#: optimiser steps per stage of the recorded default MAV demo run (its results.json ``steps_per_stage``),
+#: at which the fixed-step probes (``mav_hires_demo.py``, ``mav_derotate.run_probe``) train
+RECORDED_STEPS: dict[str, int] = json.loads(
+    (Path(__file__).resolve().parents[1] / "docs" / "demo_mav_results.json").read_text())["steps_per_stage"]
 
 
 def scores(seq, rel: np.ndarray) -> dict:

@@ -19,9 +19,9 @@ since at 4x the pixels the encoders cost ~4x per step and a 900 s budget would c
 ``--width-mult W`` sets the encoders' channel multiplier (the small config's 0.25; 0.5 is 4x their
 FLOPs): the next suspect, the encoder's capacity.  ``--seq-len N`` trains on windows of N frames (the
 config's 6): the LSTMs start every training window from a zero state, so a longer window is more
-steps in which they can carry a velocity.  ``--batch-size B`` with ``--seq-len``: long windows at about the same frame pairs per step
-(``--seq-len 24 --batch-size 2``: 46 pairs a step against the config's 8 x 5 = 40), so the LSTMs
-learn to carry a velocity over 23 steps at the same compute.
+steps in which they can carry a velocity.  ``--batch-size B`` with ``--seq-len``: long windows at
+about the same frame pairs per step (``--seq-len 24 --batch-size 2``: 46 pairs a step against the
+config's 8 x 5 = 40), so the LSTMs learn to carry a velocity over 23 steps at the same compute.
 ``--steps-mult M``: every stage runs M times the recorded steps (training length alone).
 ``--prior-frontend``: the front-end is trained (stage 1) under the dual decoder with AGE on, so
 the AGE rotation prior carries the rotation from the first step and the front-end's gradient is the
@@ -41,6 +41,7 @@ import sys
 from dataclasses import replace
 
 import dbvio_train.train.config as config
+from mav_fit import RECORDED_STEPS  # this folder is the script's sys.path[0]
 from dbvio_train import demo
 
 ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -56,7 +57,7 @@ ap.add_argument("--prior-frontend", action="store_true",
                 help="stage 1 trains the front-end under the dual decoder with AGE and its rotation prior")
 args = ap.parse_args()
 #: steps run per stage in the recorded default MAV run (results.json ``steps_per_stage``)
-STEPS = {"frontend": 882, "dual": 483, "age": 483}
+STEPS = RECORDED_STEPS
 
 _load = config.load_config
 
@@ -64,7 +65,8 @@ _load = config.load_config
 def load_hires(path):
     cfg = _load(path)
     stages = tuple(s if args.quick or s.name not in STEPS else
-                   replace(s, steps_per_epoch=max(1, round(args.steps_mult * STEPS[s.name] / s.epochs))) for s in cfg.stages)
+                   replace(s, steps_per_epoch=max(1, round(args.steps_mult * STEPS[s.name] / s.epochs)))
+                   for s in cfg.stages)
     height, width = (32, 64) if args.quick else (64, 128)
     wm = {} if args.width_mult is None else {"width_mult": args.width_mult}
     window = {} if args.seq_len is None else {"seq_len": args.seq_len}

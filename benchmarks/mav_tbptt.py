@@ -144,7 +144,8 @@ def main() -> None:
     train_feats = [features(model, s) for s in train]
     test_feats = [features(model, s) for s in test]
     print(f"features {time.perf_counter() - t0:.0f} s", flush=True)
-    res = {"checkpoint": args.checkpoint, "epochs": args.epochs, "window": args.window, "lr": args.lr, "seed": args.seed,
+    res = {"checkpoint": args.checkpoint, "epochs": args.epochs, "window": args.window, "lr": args.lr,
+           "seed": args.seed,
            "before": evaluate(model.branch_trans, model, test, test_feats, MAV_FULL.lengths_m)}
     for mode in ("tbptt", "zero_state"):
         for p in model.branch_trans.parameters():
