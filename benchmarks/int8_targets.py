@@ -15,11 +15,14 @@ from __future__ import annotations
 from typing import Any, Callable
 
 #: the int8 variants a user could run instead of the default (their fastest is the target's reference)
-INT8_VARIANTS = ("ort_int8", "ort_int8_qlinearconv", "openvino_int8", "openvino_int8_lowered", "openvino_int8_encoders")
-#: ``benchmarks/soak.py`` arguments of the memory-first int8 profile: onnxruntime only (OpenVINO's
-#: libraries and CPU plugin alone cost ~70 MB of RSS) with every conv a QLinearConv (the lowered
-#: conv-GEMM form's im2col buffers cost activation memory); its speed is ``ort_int8_qlinearconv``'s
-LOW_MEMORY_ARGS = ("--backend", "onnxruntime", "--int8-conv", "qlinearconv")
+INT8_VARIANTS = ("ort_int8", "ort_int8_qlinearconv", "int8_low_memory", "openvino_int8", "openvino_int8_lowered",
+                 "openvino_int8_encoders")
+#: ``benchmarks/soak.py`` arguments of the memory-first int8 profile,
+#: :meth:`~dbvio_runtime.options.OdometerOptions.low_memory`: onnxruntime only (OpenVINO's libraries
+#: and CPU plugin alone cost ~50 MB of RSS), every conv a QLinearConv (the lowered conv-GEMM form's
+#: im2col buffers cost activation memory), graphs one after the other (side by side, both encoders'
+#: activations are live at once); its speed is ``int8_low_memory``'s, timed at the same threads
+LOW_MEMORY_ARGS = ("--low-memory",)
 #: the stereo baseline the synthetic pair is rendered with (KITTI's, m)
 BASELINE_M = 0.54
 
@@ -50,6 +53,7 @@ def results(med: dict[str, float], timings: dict[str, Any], flops: float, peak_i
         "int8_p50_ms": round(d.median_ms, 3), "int8_p99_ms": round(d.p99_ms, 3),
         "int8_floor_ms": round(int8_floor_ms, 3), "peak_int8_gemm": peak_int8.to_dict(),
         "int8_peak_rss_mb": int8_soak["peak_rss_mb"], "int8_steady_rss_mb": int8_soak["steady_rss_mb"],
+        "int8_soak_threads": int8_soak["threads"],
         "int8_rss_drift_mb": int8_soak["steady_drift_mb"], "soak_int8": int8_soak,
         "stereo_depth_ms": round(med["stereo_depth"], 3),
         "stereo_depth_half_res_ms": round(med["stereo_depth_half_res"], 3),
@@ -59,8 +63,9 @@ def results(med: dict[str, float], timings: dict[str, Any], flops: float, peak_i
     }
     if low_memory_soak is not None:
         out["int8_low_memory_peak_rss_mb"] = low_memory_soak["peak_rss_mb"]
-        out["int8_low_memory_ms"] = round(med["ort_int8_qlinearconv"], 3)
-        out["int8_low_memory_over_default"] = round(med["ort_int8_qlinearconv"] / med["default_int8"], 3)
+        out["int8_low_memory_ms"] = round(med["int8_low_memory"], 3)
+        out["int8_low_memory_over_default"] = round(med["int8_low_memory"] / med["default_int8"], 3)
+        out["int8_low_memory_over_int8_floor"] = round(med["int8_low_memory"] / int8_floor_ms, 3)
         out["soak_int8_low_memory"] = low_memory_soak
     out["int8_targets"] = {
         "default_over_fastest_int8": round(med["default_int8"] / measured[fastest], 3),  # target <= 1.05
@@ -84,8 +89,9 @@ def render(c: dict[str, Any]) -> str:
             f"(default/floor {t['default_over_int8_floor']:.2f}, target <= 1.6); int8 peak RSS "
             f"{c['int8_peak_rss_mb']:.0f} MB (target < 250: {'met' if t['int8_peak_rss_under_250_mb'] else 'not met'}), "
             f"drift {c['int8_rss_drift_mb']:.2f} MB; "
-            + (f"memory-first profile (onnxruntime, QLinearConv) peak RSS {c['int8_low_memory_peak_rss_mb']:.0f} MB at "
-               f"{c['int8_low_memory_ms']:.1f} ms ({c['int8_low_memory_over_default']:.2f}x the default's step); "
+            + (f"memory-first profile (`OdometerOptions.low_memory()`: onnxruntime, QLinearConv, sequential) peak RSS "
+               f"{c['int8_low_memory_peak_rss_mb']:.0f} MB at {c['int8_low_memory_ms']:.1f} ms "
+               f"({c['int8_low_memory_over_default']:.2f}x the default's step); "
                if "int8_low_memory_peak_rss_mb" in c else "")
             + f"stereo depth {c['stereo_depth_ms']:.1f} ms "
             f"(matched at half resolution {c['stereo_depth_half_res_ms']:.1f} ms), default int8 step with it "

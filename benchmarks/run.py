@@ -120,11 +120,13 @@ def bench_config(name: str, args: argparse.Namespace, peak_gflops: float, peak_i
     soak_first = _soak(model_dir, min(soak_steps, 20), args.soak_threads, graph_cache)
     soak = _soak(model_dir, soak_steps, args.soak_threads, graph_cache)
     soak_nocache = _soak(model_dir, min(soak_steps, 20), args.soak_threads, "none")
-    # the int8 folder as from_dir loads it by default (backend / conv form chosen here): first load, then warm
-    _soak(model_dir / "int8", 5, args.soak_threads, graph_cache)
-    soak_int8 = _soak(model_dir / "int8", min(soak_steps, 1000), args.soak_threads, graph_cache)
-    # the memory-first profile: onnxruntime only (no OpenVINO libraries), every conv a QLinearConv
-    soak_int8_lowmem = _soak(model_dir / "int8", min(soak_steps, 1000), args.soak_threads, graph_cache,
+    # the int8 folder as from_dir loads it by default (backend / conv form chosen here): first load, then
+    # warm; at the threads its step is timed at, so that its peak RSS is the timed configuration's (a
+    # thread budget of 1 runs the graphs one after the other: less memory than the default's parallel step)
+    _soak(model_dir / "int8", 5, args.threads, graph_cache)
+    soak_int8 = _soak(model_dir / "int8", min(soak_steps, 1000), args.threads, graph_cache)
+    # the memory-first profile (OdometerOptions.low_memory()), timed below at the same threads
+    soak_int8_lowmem = _soak(model_dir / "int8", min(soak_steps, 1000), args.threads, graph_cache,
                              *int8_targets.LOW_MEMORY_ARGS)
     if not args.keep_samples:
         for s_ in (soak_first, soak, soak_nocache, soak_int8, soak_int8_lowmem):
@@ -134,6 +136,8 @@ def bench_config(name: str, args: argparse.Namespace, peak_gflops: float, peak_i
                 "ort_fp32_sequential": (model_dir, False), "ort_int8_sequential": (model_dir / "int8", False)}
     odos = {k: TimedOdometer.load(d, threads=args.threads, parallel=par, graph_cache=graph_cache)
             for k, (d, par) in variants.items()}
+    odos["int8_low_memory"] = TimedOdometer.load(model_dir / "int8", threads=args.threads, parallel=False,
+                                                 graph_cache=graph_cache, int8_conv="qlinearconv")
     # the same graphs on OpenVINO (fp32; int8 QDQ; the lowered int8 where OpenVINO reads it; QDQ with
     # OpenVINO encoders): see benchmarks/openvino_bench.py
     ov_odos, ov_skipped = openvino_bench.load_variants(openvino_bench.variant_folders(model_dir, QLINEARCONV),
@@ -309,7 +313,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--block", type=int, default=3, help="interleaving block size")
     ap.add_argument("--soak-steps", type=int, default=None, help="default: 10000 small, 100 paper, 200 quick")
     ap.add_argument("--soak-threads", type=int, default=1,
-                    help="intra-op threads of the memory soak (memory, not latency: 1 keeps it short on shared cores)")
+                    help="intra-op threads of the fp32 memory soaks (1 keeps them short on shared cores); the int8 "
+                         "soaks run at --threads, the configuration whose step is timed")
     ap.add_argument("--no-training", action="store_true", help="skip the training-throughput section")
     ap.add_argument("--keep-samples", action="store_true", help="keep the soak's RSS samples in bench.json")
     args = ap.parse_args(argv)

@@ -114,11 +114,12 @@ class RealisticStream:
 
 def soak(model_dir: str | Path, steps: int, threads: int | None = 2, sample_every: int = 100,
          stream: str = "realistic", seed: int = 0, graph_cache: str = "auto", backend: str = "auto",
-         int8_conv: str = "auto") -> dict:
+         int8_conv: str = "auto", low_memory: bool = False) -> dict:
     """Run ``steps`` odometer steps; return RSS samples and their summary (MiB), latency and events.
 
     ``backend``/``int8_conv`` force :class:`~dbvio_runtime.options.OdometerOptions`' choices
-    (``"auto"``: what ``from_dir`` picks on this machine), so a memory profile can be soaked too."""
+    (``"auto"``: what ``from_dir`` picks on this machine); ``low_memory``: the
+    :meth:`~dbvio_runtime.options.OdometerOptions.low_memory` profile instead (it sets both)."""
     from benchmarks.memory import peak_rss_mb, rss_mb
     from benchmarks.workload import SyntheticStream
     from dbvio_runtime.errors import ImuWindowError
@@ -127,9 +128,13 @@ def soak(model_dir: str | Path, steps: int, threads: int | None = 2, sample_ever
     rss_start = rss_mb()
     t0 = time.perf_counter()
     cache = None if graph_cache == "none" else graph_cache
-    odo = Odometer.from_dir(model_dir, options=OdometerOptions(threads=threads, keep_trajectory=False,
-                                                               graph_cache=cache, backend=backend,
-                                                               int8_conv=int8_conv))
+    if low_memory:
+        opts = OdometerOptions.low_memory(threads=threads, keep_trajectory=False, graph_cache=cache)
+        backend, int8_conv = opts.backend, opts.int8_conv
+    else:
+        opts = OdometerOptions(threads=threads, keep_trajectory=False, graph_cache=cache, backend=backend,
+                               int8_conv=int8_conv)
+    odo = Odometer.from_dir(model_dir, options=opts)
     load_s = time.perf_counter() - t0
     rss_loaded = rss_mb()
     m = odo.manifest
@@ -170,7 +175,7 @@ def soak(model_dir: str | Path, steps: int, threads: int | None = 2, sample_ever
     q = max(len(step_s) // 4, 1)
     return {
         "model": str(model_dir), "steps": steps, "threads": threads, "stream": stream, "graph_cache": graph_cache,
-        "backend": backend, "int8_conv": int8_conv,
+        "backend": backend, "int8_conv": int8_conv, "parallel": opts.parallel,
         "graph_choices": {g: f"{c.get('backend')}/{c.get('variant')}" for g, c in odo.graph_choices.items()},
         "rss_start_mb": round(rss_start, 2), "rss_after_load_mb": round(rss_loaded, 2),
         "peak_rss_mb": round(peak_rss_mb(), 2), "steady_rss_mb": round(float(np.median(half)), 2),
@@ -198,10 +203,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="optimised-graph cache folder, 'auto' (the runtime default) or 'none'")
     ap.add_argument("--backend", default="auto", help="OdometerOptions.backend (auto, onnxruntime, openvino)")
     ap.add_argument("--int8-conv", default="auto", help="OdometerOptions.int8_conv (auto, conv_gemm, qlinearconv)")
+    ap.add_argument("--low-memory", action="store_true",
+                    help="OdometerOptions.low_memory() (onnxruntime, QLinearConv, graphs one after the other)")
     ap.add_argument("--json", type=Path, help="write the result here (default: stdout)")
     args = ap.parse_args(argv)
     res = soak(args.model, args.steps, args.threads, args.sample_every, args.stream, args.seed, args.graph_cache,
-               args.backend, args.int8_conv)
+               args.backend, args.int8_conv, args.low_memory)
     text = json.dumps(res, indent=1)
     if args.json:
         args.json.write_text(text + "\n", encoding="utf-8")

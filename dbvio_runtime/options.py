@@ -119,6 +119,21 @@ class OdometerOptions:
     zupt_anchor_min_frames: int = 6
     zupt_max_anchor_disparity_px: float = 0.5
 
+    @classmethod
+    def low_memory(cls, **overrides: object) -> OdometerOptions:
+        """The memory-first profile: every graph on onnxruntime, every int8 conv a ``QLinearConv``, one
+        graph after the other (``overrides`` set any other field).
+
+        Why: the speed-first default may put the encoders on OpenVINO (its libraries and CPU plugin
+        cost ~50 MB before a graph is loaded), lowers large int8 convs to im2col + GEMM (larger
+        activations), and runs the two encoders side by side, so both encoders' activations are live
+        at once.  Measured on the paper int8 model (``benchmarks/run.py``, the same threads for the
+        step time and the soak): the default's peak RSS ~290 MB, this profile's ~230 MB, for a
+        slower step (benchmarks/results/README.md)."""
+        fields = {"backend": "onnxruntime", "int8_conv": "qlinearconv", "parallel": False}
+        fields.update(overrides)
+        return cls(**fields)  # type: ignore[arg-type]
+
     def resolved_graph_cache(self) -> Path | None:
         if self.graph_cache is None:
             return None

@@ -85,8 +85,13 @@ def test_quick_benchmark_run_writes_report(tmp_path):
     assert small["int8_p99_ms"] >= small["int8_p50_ms"]
     assert small["default_int8_with_stereo_ms"] > small["stereo_depth_ms"]
     assert small["fastest_int8_ms"] == min(small[k] for k in ("ort_int8_ms", "ort_int8_qlinearconv_ms",
+                                                              "int8_low_memory_ms",
                                                               "openvino_int8_ms", "openvino_int8_lowered_ms",
                                                               "openvino_int8_encoders_ms") if small.get(k))
+    # the int8 memory figures are those of the configurations whose steps are timed (same threads)
+    assert small["int8_soak_threads"] == small["soak_int8_low_memory"]["threads"] == 2
+    assert small["soak_int8_low_memory"]["parallel"] is False and small["soak_int8"]["parallel"] is True
+    assert small["int8_low_memory_peak_rss_mb"] > 0 and small["int8_low_memory_ms"] > 0
     assert set(small["default_int8_choices"]) == set(graphs) and "as `Odometer.from_dir` picks it" in md
     assert doc["peak_int8_gemm"]["peak_gops"] > 0 and isinstance(doc["environment"]["cpu_flags"], list)
     if importlib.util.find_spec("openvino") is not None:  # the OpenVINO columns (same run, same inputs)

@@ -93,6 +93,25 @@ def test_forced_forms_give_the_same_poses(lowered_int8, tmp_path):
     assert np.abs(poses["conv_gemm"] - poses["qlinearconv"]).max() <= 1e-4
 
 
+def test_the_low_memory_profile_runs_onnxruntime_qlinearconv_one_graph_at_a_time(lowered_int8, tmp_path):
+    """``OdometerOptions.low_memory()``: the memory-first profile the benchmark soaks and times."""
+    lm = OdometerOptions.low_memory(threads=1, graph_cache=str(tmp_path / "cache"), keep_trajectory=False)
+    assert (lm.backend, lm.int8_conv, lm.parallel, lm.threads, lm.keep_trajectory) == \
+        ("onnxruntime", "qlinearconv", False, 1, False)
+    assert OdometerOptions.low_memory(parallel=True).parallel  # an override wins
+    with pytest.raises(InputError, match="backend"):
+        OdometerOptions.low_memory(backend="tensorrt")  # still validated
+    stream = make_stream(6, seed=8)
+    odo = Odometer.from_dir(lowered_int8, options=lm)
+    assert odo.graph_workers == 1
+    assert {c["backend"] for c in odo.graph_choices.values()} == {"onnxruntime"}
+    assert odo.graph_choices["rgb_encoder"]["variant"] == "qlinearconv"
+    forced = Odometer.from_dir(lowered_int8, options=_opts(tmp_path, backend="onnxruntime", int8_conv="qlinearconv"))
+    a = np.array([r.pose for r in run_odometer(odo, stream, np.eye(3))])
+    b = np.array([r.pose for r in run_odometer(forced, stream, np.eye(3))])
+    assert np.abs(a - b).max() <= 1e-9  # the schedule changes when graphs run, not what they compute
+
+
 def test_bad_options_and_a_tampered_variant_are_refused(lowered_int8, tmp_path):
     with pytest.raises(InputError, match="backend"):
         OdometerOptions(backend="tensorrt")
