@@ -60,9 +60,14 @@ class DepthNormalisation:
     def inverse(self, depth_m: NDArray[np.floating]) -> NDArray[np.float32]:
         """Metres -> normalised inverse depth ``d_min / clip(d, d_min, d_max)``; holes -> 0."""
         d = np.asarray(depth_m, dtype=np.float32)
-        valid = np.isfinite(d) & (d > 0)
-        inv = np.zeros(d.shape, dtype=np.float32)
-        inv[valid] = np.float32(self.min_depth_m) / np.clip(d[valid], self.min_depth_m, self.max_depth_m)
+        # whole-array passes into one buffer (2.4x faster than gathering the valid pixels at 384 x 768);
+        # holes computed as NaN/Inf/garbage here are overwritten with 0 below
+        with np.errstate(invalid="ignore", divide="ignore"):
+            inv = np.clip(d, self.min_depth_m, self.max_depth_m)
+            np.divide(np.float32(self.min_depth_m), inv, out=inv)
+        hole = ~(d > 0)  # NaN, 0 and negatives
+        hole |= d == np.inf
+        inv[hole] = 0.0
         return inv
 
 
@@ -99,10 +104,11 @@ def as_rgb_frame(frame: object, name: str = "frame") -> NDArray[np.uint8]:
 def preprocess_rgb(frame: NDArray[np.uint8], height: int, width: int) -> NDArray[np.float32]:
     """``uint8 (H, W, 3) RGB -> float32 (3, height, width)`` network input."""
     a = _resize(check_rgb_frame(frame), height, width)
-    out = a.astype(np.float32)
+    out = np.empty((3, height, width), dtype=np.float32)
+    np.copyto(out, a.transpose(2, 0, 1), casting="unsafe")  # HWC uint8 -> CHW float32 in one pass
     out *= np.float32(RGB_SCALE)
     out += np.float32(RGB_OFFSET)
-    return np.ascontiguousarray(out.transpose(2, 0, 1))
+    return out
 
 
 def check_depth_map(depth: object, name: str = "depth") -> NDArray[np.float32]:
