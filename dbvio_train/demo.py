@@ -876,7 +876,7 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
         plots[seq.name] = [str(Path(f).relative_to(out)) for f in files]
     timings["runtime_eval"] = time.perf_counter() - t
     t = time.perf_counter()
-    ood = _ood_eval(out, plan, ood_seqs, scores["dbvio_fp32"]) if ood_seqs else None
+    ood = _ood_eval(out, plan, ood_seqs, scores["dbvio_fp32"], held_est["dbvio_fp32"]) if ood_seqs else None
     if ood_seqs:
         timings["ood_eval"] = time.perf_counter() - t
     t = time.perf_counter()
@@ -987,9 +987,13 @@ def run_static_check(out: Path, plan: DemoPlan, seqs: list) -> dict[str, Any]:
     return res
 
 
-def _ood_eval(out: Path, plan: DemoPlan, ood_seqs: list, in_dist: dict[str, dict[str, Any]]) -> dict[str, Any]:
+def _ood_eval(out: Path, plan: DemoPlan, ood_seqs: list, in_dist: dict[str, dict[str, Any]],
+              in_dist_est: dict[str, np.ndarray]) -> dict[str, Any]:
     """DB-VIO fp32 (runtime) on the OOD held-out set, beside its in-distribution scores on the same
-    trajectories; ``transfer_gap`` = OOD minus in-distribution, per metric (averages)."""
+    trajectories; ``transfer_gap`` = OOD minus in-distribution, per metric (averages); ``per_step_gap``
+    the same for the 1-frame errors, with a block-bootstrap 95 % interval (:mod:`dbvio_train.eval.paired`:
+    whether the gap is more than this run's frames could give by chance)."""
+    from dbvio_train.eval.paired import per_step_transfer_gap
     from dbvio_train.eval.static import static_motion
     from dbvio_train.train.evaluate import evaluate_sequence
 
@@ -997,6 +1001,7 @@ def _ood_eval(out: Path, plan: DemoPlan, ood_seqs: list, in_dist: dict[str, dict
     per_id: dict[str, dict[str, Any]] = {}
     static = {}
     pairs = {}
+    gt, est = {}, {}
     for seq in ood_seqs:
         base = seq.name.removeprefix("ood_")  # the in-distribution held-out sequence of the same trajectory
         T_gt = seq.T_world_cam
@@ -1006,14 +1011,17 @@ def _ood_eval(out: Path, plan: DemoPlan, ood_seqs: list, in_dist: dict[str, dict
         per_id[base] = {k: in_dist[base][k] for k in SCORE_KEYS}
         static[seq.name] = static_motion(seq.times_s, T, T_gt)
         pairs[base] = seq.name
+        gt[base], est[base] = T_gt, T
 
     ood_avg, id_avg = method_entry(per_ood), method_entry(per_id)
     gap = {k: None if ood_avg[k] is None or id_avg[k] is None else ood_avg[k] - id_avg[k]
            for k in ("t_rel_pct", "r_rel_deg_per_km", "ate_rmse_m", "ate_se3_rmse_m")}
     from dbvio_train.eval.static import combine_static_motion
 
+    step_gap = {k: v.to_dict() for k, v in per_step_transfer_gap(gt, {b: in_dist_est[b] for b in gt}, est).items()}
     return {"sequences": pairs, "imaging": {s.name: s.imaging for s in ood_seqs},
             "dbvio_fp32": ood_avg, "dbvio_fp32_in_distribution": id_avg, "transfer_gap": gap,
+            "per_step_gap": step_gap,
             "static": {**combine_static_motion(list(static.values())).summary(),
                        "per_sequence": {k: v.summary() for k, v in static.items()}}}
 
@@ -1041,4 +1049,18 @@ def _ood_report(results: dict) -> list[str]:
             "DB-VIO fp32 runtime.", "",
             table, "",
             f"Transfer gap (OOD minus in-distribution, averages): **t_rel {g['t_rel_pct']:+.2f} %**, "
-            f"r_rel {g['r_rel_deg_per_km']:+.1f} deg/km, ATE {g['ate_rmse_m']:+.2f} m.", ""]
+            f"r_rel {g['r_rel_deg_per_km']:+.1f} deg/km, ATE {g['ate_rmse_m']:+.2f} m.", "",
+            *_per_step_gap_lines(ood.get("per_step_gap"))]
+
+
+def _per_step_gap_lines(step: dict | None) -> list[str]:
+    """The report's per-step transfer gap (absent in results written before it existed)."""
+    if not step:
+        return []
+    t, r = step["trans_cm"], step["rot_deg"]
+    verdict = lambda x: "excludes 0" if x["excludes_zero"] else "includes 0"  # noqa: E731
+    return [f"Per step (1-frame RPE, the same {t['num_steps']} frames, paired): translation "
+            f"{t['mean_a']:.2f} -> {t['mean_b']:.2f} cm, gap **{t['gap']:+.2f} cm** (95 % block-bootstrap interval "
+            f"{t['ci95'][0]:+.2f} to {t['ci95'][1]:+.2f}, {verdict(t)}); rotation {r['gap']:+.4f} deg "
+            f"({r['ci95'][0]:+.4f} to {r['ci95'][1]:+.4f}, {verdict(r)}). The interval covers this model on these "
+            "frames, not another training run.", ""]

@@ -90,6 +90,10 @@ def test_quick_demo_end_to_end(tmp_path):
     assert ood["transfer_gap"]["t_rel_pct"] == pytest.approx(
         ood["dbvio_fp32"]["t_rel_pct"] - ood["dbvio_fp32_in_distribution"]["t_rel_pct"])
     assert "## Out-of-distribution imaging (transfer gap)" in report
+    # the per-step gap: the same frames' 1-frame errors, paired, with a block-bootstrap interval
+    step = ood["per_step_gap"]["trans_cm"]
+    assert step["num_sequences"] == 1 and step["mean_b"] - step["mean_a"] == pytest.approx(step["gap"])
+    assert step["ci95"][0] <= step["gap"] <= step["ci95"][1] and "Per step (1-frame RPE" in report
 
 
 def test_mav_plan_keeps_v1_02_windows_apart_and_draws_an_imu_unit():
