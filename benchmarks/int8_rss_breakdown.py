@@ -18,8 +18,10 @@ Modes:
 
 * ``default``: the runtime as it is (since the IR cache landed, OpenVINO compiles from a cached IR
   and drops its mapped weight pages: :mod:`dbvio_runtime.openvino_backend`); ``memory-first``:
-  ``backend="onnxruntime", int8_conv="qlinearconv"`` (no OpenVINO); ``ov-onnx``: the graphs the
-  choice cache puts on OpenVINO compiled from their ONNX files (the default before the IR cache);
+  ``OdometerOptions.low_memory()`` (no OpenVINO; graphs one after the other -- at ``--threads 1``, which
+  the recorded breakdown used, the same as ``backend="onnxruntime", int8_conv="qlinearconv"`` was);
+  ``ov-onnx``: the graphs the choice cache puts on OpenVINO compiled from their ONNX files (the
+  default before the IR cache);
 * the probes that led to the IR cache (``ov-ir``, ``ov-ir-release``, ``ov-ir-cache-release``:
   batch-fixed IR files, their weight pages dropped, OpenVINO's ``CACHE_DIR``) are in this script
   at ``e8995f6``, which recorded ``int8-rss-breakdown-avx512vnni-noamx``; the runtime does what
@@ -117,7 +119,7 @@ def child(model_dir: Path, mode: str, steps: int, threads: int, work: Path) -> d
     )
 
     mark("dbvio_runtime modules")
-    import onnxruntime  # noqa: F401
+    import onnxruntime  # noqa: F401  (its import is what this stage measures)
 
     mark("onnxruntime (import)")
     uses_ov = mode != "memory-first" and openvino_available()
@@ -132,8 +134,8 @@ def child(model_dir: Path, mode: str, steps: int, threads: int, work: Path) -> d
         tiny.create_infer_request().infer({0: np.zeros((1, 8), np.float32)})
         del tiny
         mark("OpenVINO CPU plugin (a one-op model)")
-    extra = {"backend": "onnxruntime", "int8_conv": "qlinearconv"} if mode == "memory-first" else {}
-    opts = OdometerOptions(threads=threads, keep_trajectory=False, **extra)
+    opts = (OdometerOptions.low_memory(threads=threads, keep_trajectory=False) if mode == "memory-first"
+            else OdometerOptions(threads=threads, keep_trajectory=False))
     m = Manifest.load(model_dir)
     plan = thread_plan(graph_levels(m), opts.threads, opts.small_graph_threads, opts.parallel)
     cache_dir = opts.resolved_graph_cache()

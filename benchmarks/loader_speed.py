@@ -67,7 +67,7 @@ def measure(frames: int = 120, workers: int = 2, batch: int = 16, seq_len: int =
         kw = dict(seq_len=seq_len, stride=1, k=10, height=256, width=512, use_depth=True,
                   depth_norm=DepthNormalisation(), augment=True, raw_frames=True, cache_dir=Path(tmp) / "cache")
         t0 = time.perf_counter()
-        cold = VioWindowDataset([seq], **kw)
+        VioWindowDataset([seq], **kw)  # the first build writes the frame cache (what build_s times)
         build_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         warm = VioWindowDataset([seq], **kw)

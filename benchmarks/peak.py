@@ -42,7 +42,6 @@ def _best_gflops(fn, n: int, repeats: int) -> float:
 
 
 def _ort_matmul_session(n: int, threads: int | None):
-    import onnx
     import onnxruntime as ort
     from onnx import TensorProto, helper, numpy_helper
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from dbvio_runtime.errors import DataFormatError
-from dbvio_runtime.geometry import quat_wxyz_to_matrix, se3_from_rt, se3_inverse, se3_relative, se3_to_rotvec_trans
+from dbvio_runtime.geometry import se3_from_rt, se3_relative, se3_to_rotvec_trans
 from dbvio_train.data.euroc import load_euroc
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -116,7 +116,7 @@ def test_gaps_and_truncated_records_split_into_valid_segments(tmp_path, v102_lin
     from dbvio_train.data.sequence import split_segments
 
     root = tmp_path / "g"
-    cam_ts = _write_fixture(root, v102_lines, n_frames=9)
+    _write_fixture(root, v102_lines, n_frames=9)
     full = load_euroc(root)
     imu = root / "mav0" / "imu0" / "data.csv"
     lines = imu.read_text().splitlines()

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from dbvio_runtime.errors import DataFormatError, InputError
-from dbvio_runtime.geometry import se3_from_rt, se3_inverse, se3_relative, se3_to_rotvec_trans, so3_exp
+from dbvio_runtime.geometry import se3_from_rt, se3_relative, se3_to_rotvec_trans, so3_exp
 from dbvio_train.data.kitti import ODOMETRY_TO_RAW, load_kitti, parse_kitti_timestamp
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from dbvio_runtime.errors import InputError
-from dbvio_runtime.geometry import euler_zyx_to_matrix, se3_from_rt, so3_log
+from dbvio_runtime.geometry import euler_zyx_to_matrix, se3_from_rt
 from dbvio_runtime.imu import AttitudeIntegrator
 from dbvio_runtime.preprocess import preprocess_depth, preprocess_rgb
 from dbvio_train.data.sequence import Sequence

@@ -11,7 +11,6 @@ import pytest
 import torch
 
 from dbvio_train.train.checkpoint import load_checkpoint_dict
-from dbvio_train.train.config import TrainConfig
 
 REPO = Path(__file__).resolve().parents[1]
 

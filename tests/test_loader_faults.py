@@ -9,7 +9,6 @@ duplicate or unsorted OXTS stamps are repaired with a warning (tests in test_dat
 
 from __future__ import annotations
 
-import pickle
 import warnings
 from pathlib import Path
 
@@ -17,7 +16,7 @@ import numpy as np
 import pytest
 
 from dbvio_runtime.errors import DataFormatError
-from dbvio_runtime.euroc_reader import EurocSequence, read_depth_file
+from dbvio_runtime.euroc_reader import EurocSequence
 from runtime_streams import make_stream, write_euroc
 
 FAULTS = {"injected": 0}

@@ -53,7 +53,7 @@ def bad_calls(stream):
     """(label, kwargs, expected error) for frame N_WARM."""
     i = N_WARM
     g = good_args(stream, i)
-    t, blk, f = g["timestamp"], g["imu"], g["frame"]
+    blk, f = g["imu"], g["frame"]
     t_prev = float(stream.frame_times_s[i - 1])
     nan_imu = blk.copy()
     nan_imu[1, 3] = np.nan

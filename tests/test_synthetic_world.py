@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dbvio_runtime.geometry import rotation_angle, se3_inverse, so3_exp
+from dbvio_runtime.geometry import rotation_angle, so3_exp
 from dbvio_train.data.euroc import load_euroc
 from dbvio_train.data.synthetic import ImuNoise, make_sequence, write_euroc
 from dbvio_train.data.synthetic.imu_synth import synthesize_imu
