@@ -32,7 +32,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .errors import DbvioRuntimeError
+from .errors import DbvioRuntimeError, InputError
 from .imu import GRAVITY_ALIGN_WINDOW_S
 
 
@@ -109,7 +109,7 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
                  match_rate: bool = True, on_step: Callable[..., None] | None = None, sequence: Any = None,
                  kitti_raw: str | Path | None = None, stereo_scale: float = 1.0,
                  kitti_clock_offset_s: float | None = None, backend: str = "auto", int8_conv: str = "auto",
-                 zero_velocity: bool = True):
+                 zero_velocity: bool = True, low_memory: bool = False):
     """Run the model over the sequence; returns the odometer (its ``trajectory`` holds the result).
 
     The sequence's own rig (:mod:`dbvio_runtime.sequence_rig`: ``sensor.yaml`` files, or the
@@ -122,6 +122,8 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
     frames in between is carried on), or refuse a rate that cannot be matched.  ``on_step(odo,
     result, frame, depth_m)`` is called after every accepted frame (the step log, the viewer).
     ``zero_velocity``: hold the pose while the platform stands still (:mod:`dbvio_runtime.zero_velocity`).
+    ``low_memory``: :meth:`~dbvio_runtime.options.OdometerOptions.low_memory` (onnxruntime, QLinearConv,
+    graphs one after the other); it sets the backend and conv form, so it refuses others than "auto".
     """
     from .euroc_reader import EurocSequence
     from .imu import initial_camera_attitude
@@ -138,8 +140,14 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
     from .sequence_rig import SequenceRig
 
     # one session policy for the model's graphs and a depth network
-    opts = OdometerOptions(threads=threads, backend=backend, int8_conv=int8_conv, zero_velocity=zero_velocity,
-                           **({} if match_rate else {"min_interval_fraction": None}))
+    common = {"threads": threads, "zero_velocity": zero_velocity, **({} if match_rate else {"min_interval_fraction": None})}
+    if low_memory:
+        if (backend, int8_conv) != ("auto", "auto"):
+            raise InputError(f"low_memory sets backend and int8_conv itself; got backend={backend!r}, "
+                             f"int8_conv={int8_conv!r}")
+        opts = OdometerOptions.low_memory(**common)
+    else:
+        opts = OdometerOptions(backend=backend, int8_conv=int8_conv, **common)
 
     # ``sequence``: an opened source with EurocSequence's interface (a BagSequence); it carries
     # no calibration files, so its rig comes from ``camchain`` only
@@ -297,6 +305,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="library of the conv graphs (auto: measured on this machine at first load, cached)")
     ap.add_argument("--int8-conv", choices=("auto", "conv_gemm", "qlinearconv"), default="auto",
                     help="form of an int8 model's lowered convolutions (auto: measured on this machine)")
+    ap.add_argument("--low-memory", action="store_true",
+                    help="the memory-first profile (OdometerOptions.low_memory(): onnxruntime, QLinearConv, graphs "
+                         "one after the other; ~230 MB peak against ~290 for the paper int8 model, for a slower step)")
     ap.add_argument("--depth", default=None, metavar="given|stereo|onnx:PATH[:PRESET]",
                     help="depth for DGF models: the sequence's depth0, stereo from cam0/cam1, or a monocular depth "
                          "ONNX network (presets depth_anything_v2, metric3d); default: given if the sequence has "
@@ -353,7 +364,8 @@ def main(argv: list[str] | None = None) -> int:
                            on_step=(lambda *a: [h(*a) for h in hooks]) if hooks else None, sequence=bag,
                            kitti_raw=args.kitti_raw, stereo_scale=args.stereo_scale,
                            kitti_clock_offset_s=args.kitti_clock_offset, backend=args.backend,
-                           int8_conv=args.int8_conv, zero_velocity=not args.no_zero_velocity)
+                           int8_conv=args.int8_conv, zero_velocity=not args.no_zero_velocity,
+                           low_memory=args.low_memory)
         odo.write_trajectory(args.out, args.format)
         if args.format == "kitti":
             from .trajectory_io import write_times

@@ -179,6 +179,15 @@ def test_dbvio_run_forces_backend_and_int8_form(lowered_int8, tmp_path):
     odo = run_sequence(lowered_int8, tmp_path / "seq", threads=1, quiet=True, backend="onnxruntime",
                        int8_conv="qlinearconv")
     assert odo.options.backend == "onnxruntime" and odo.graph_choices["rgb_encoder"]["variant"] == "qlinearconv"
+    # --low-memory: the memory-first profile, which sets both; a forced backend beside it is refused
+    lm = tmp_path / "low_memory.tum"
+    assert run_main([str(lowered_int8), str(tmp_path / "seq"), "--out", str(lm), "--quiet", "--threads", "1",
+                     "--low-memory"]) == 0
+    assert np.abs(read_tum(lm).T_world_cam - trajs["qlinearconv"]).max() <= 1e-9
+    odo = run_sequence(lowered_int8, tmp_path / "seq", threads=1, quiet=True, low_memory=True)
+    assert (odo.options.backend, odo.options.int8_conv, odo.options.parallel) == ("onnxruntime", "qlinearconv", False)
+    assert run_main([str(lowered_int8), str(tmp_path / "seq"), "--out", str(lm), "--quiet", "--low-memory",
+                     "--backend", "openvino"]) == 2
 
 
 class _FakeSession:
