@@ -65,6 +65,7 @@ BASE = '[data]\nkind = "synthetic"\n[model]\npreset = "small"\n[[stages]]\nname 
         (BASE.replace('"synthetic"', '"kitti"'), ["root"]),
         ('[data]\nkind = "synthetic"\n', ["stages"]),
         ("batch_size = [", ["invalid TOML"]),
+        (BASE.replace('kind = "synthetic"', 'kind = "synthetic"\naugment_frame_gain = 1.5'), ["augment_frame_gain"]),
     ],
 )
 def test_bad_configs_name_the_file_and_the_key(tmp_path, text, words):
@@ -166,3 +167,18 @@ def test_stage_age_init_is_checked_against_its_choices_and_the_model():
     d["model"]["use_age"] = False
     with pytest.raises(ConfigError, match="needs a model with AGE"):
         TrainConfig.from_dict(d).validate()
+
+
+def test_the_per_frame_exposure_augmentation_reaches_the_training_windows(tmp_path):
+    """``[data] augment_frame_gain``: each frame's extra gain in the training windows (default: the 0.03 of before)."""
+    from dbvio_train.data.synthetic import make_sequence
+    from dbvio_train.train.loop import _build_dataset
+
+    seq = make_sequence("car", seconds=1.0, height=32, width=64, seed=3)
+    for extra, want in (("", 0.03), ("augment_frame_gain = 0.15\n", 0.15)):
+        text = BASE.replace('kind = "synthetic"', 'kind = "synthetic"\naugment = true\n' + extra)
+        cfg = load_config(_write(tmp_path, text))
+        ds = _build_dataset(cfg, cfg.model_config(), [seq])
+        assert ds.augmentation.per_frame_gain == want
+    off = load_config(_write(tmp_path, BASE))
+    assert _build_dataset(off, off.model_config(), [seq]).augmentation is None

@@ -45,6 +45,10 @@ class DataConfig:
     val_sequences: tuple[str, ...] | None = None
     stride: int = 1
     augment: bool = False
+    #: with ``augment``: each frame's extra exposure gain is drawn from ``1 +- augment_frame_gain`` (on top
+    #: of the window's gain), the frame-to-frame auto-exposure change a pair can show
+    #: (``data.windows.Augmentation.per_frame_gain``)
+    augment_frame_gain: float = 0.03
     #: KITTI camera-IMU tie when <drive>_sync/image_02/timestamps.txt is absent: raw time of the first
     #: odometry frame minus the drive's first OXTS stamp (s).  Never guessed (dbvio_runtime.kitti_reader)
     kitti_clock_offset_s: float | None = None
@@ -69,6 +73,8 @@ class DataConfig:
         if self.kind != "synthetic" and not self.train_sequences:
             raise ConfigError(f"{where}.train_sequences is empty")
         _positive(self.stride, f"{where}.stride")
+        if not (0.0 <= float(self.augment_frame_gain) < 1.0):
+            raise ConfigError(f"{where}.augment_frame_gain must be in [0, 1), got {self.augment_frame_gain!r}")
         _positive(self.synthetic_seconds, f"{where}.synthetic_seconds")
         _positive(self.synthetic_height, f"{where}.synthetic_height")
         _positive(self.synthetic_width, f"{where}.synthetic_width")

@@ -234,7 +234,7 @@ def _resume_checkpoint(resume: bool | str | Path, ckpt_dir: Path, mcfg) -> dict[
 
 
 def _build_dataset(cfg: TrainConfig, mcfg, sequences) -> Dataset:
-    from dbvio_train.data.windows import VioWindowDataset
+    from dbvio_train.data.windows import Augmentation, VioWindowDataset
 
     return VioWindowDataset(
         sequences,
@@ -244,7 +244,7 @@ def _build_dataset(cfg: TrainConfig, mcfg, sequences) -> Dataset:
         height=mcfg.height,
         width=mcfg.width,
         use_depth=mcfg.use_dgf,
-        augment=cfg.data.augment,
+        augment=Augmentation(per_frame_gain=cfg.data.augment_frame_gain) if cfg.data.augment else False,
         depth_norm=mcfg.depth_normalisation,
         seed=cfg.seed,
         cache_dir=cfg.data.cache_dir,
