@@ -1,6 +1,7 @@
-"""Experiment (issue 17, transfer): the car demo with a wider per-frame exposure augmentation.
+"""Experiment (issue 17, transfer): the car demo with a wider per-frame exposure augmentation, or with the RGB
+encoder standardising each frame.
 
-    python benchmarks/flicker_aug_demo.py OUT [--frame-gain 0.15]
+    python benchmarks/flicker_aug_demo.py OUT [--frame-gain G] [--frame-norm]
 
 Why: one factor at a time (``benchmarks/ood_factors.py``), the OOD imaging's frame-to-frame exposure
 flicker -- 10-14 % per frame and an auto-exposure step in 5 % of the frames -- is what costs the car
@@ -9,7 +10,9 @@ lens, grayscale, blur, noise, JPEG and rolling shutter cost nothing measurable. 
 no imaging chain at all, and training augments each frame's gain by at most 3 %
 (``[data] augment_frame_gain``). This runs ``dbvio-demo`` unchanged except for that one value
 (``configs/demo.toml`` copied with ``augment_frame_gain`` set), under the demo's own budget; score the
-result with ``benchmarks/ood_factors.py --demo OUT``.
+result with ``benchmarks/ood_factors.py --demo OUT``. ``--frame-norm`` instead sets ``[model]
+rgb_frame_norm = true`` (:func:`dbvio_train.model.encoders.standardise_frames`): the encoder cannot see an
+exposure change between the frames of a pair at all, instead of learning to ignore one.
 """
 
 from __future__ import annotations
@@ -25,15 +28,23 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def patched_configs(dest: Path, frame_gain: float) -> Path:
-    """A copy of ``configs/`` whose car demo config (``demo.toml``) sets ``[data] augment_frame_gain``."""
+def patched_configs(dest: Path, frame_gain: float | None = None, frame_norm: bool = False) -> Path:
+    """A copy of ``configs/`` whose car demo config (``demo.toml``) sets ``[data] augment_frame_gain`` and / or
+    ``[model] rgb_frame_norm``."""
     from dbvio_train import demo
 
     shutil.copytree(demo.REPO_CONFIGS, dest)
     p = dest / "demo.toml"
-    text, n = re.subn(r"(?m)^augment = true$", f"augment = true\naugment_frame_gain = {frame_gain!r}", p.read_text())
-    if n != 1:
-        raise SystemExit(f"{p}: expected one 'augment = true' line in [data], found {n}")
+    text = p.read_text()
+    edits = []
+    if frame_gain is not None:
+        edits.append((r"(?m)^augment = true$", f"augment = true\naugment_frame_gain = {frame_gain!r}"))
+    if frame_norm:
+        edits.append((r"(?m)^\[model\]$", "[model]\nrgb_frame_norm = true"))
+    for pattern, repl in edits:
+        text, n = re.subn(pattern, repl, text)
+        if n != 1:
+            raise SystemExit(f"{p}: expected one line matching {pattern!r}, found {n}")
     p.write_text(text)
     return dest
 
@@ -41,13 +52,14 @@ def patched_configs(dest: Path, frame_gain: float) -> Path:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("out", type=Path)
-    ap.add_argument("--frame-gain", type=float, default=0.15)
+    ap.add_argument("--frame-gain", type=float, default=None, help="[data] augment_frame_gain (default: the config's)")
+    ap.add_argument("--frame-norm", action="store_true", help="[model] rgb_frame_norm = true")
     args = ap.parse_args(argv)
     from dbvio_train import demo
     from dbvio_train.demo_cli import main as demo_main
 
     with tempfile.TemporaryDirectory() as tmp:
-        demo.REPO_CONFIGS = patched_configs(Path(tmp) / "configs", args.frame_gain)
+        demo.REPO_CONFIGS = patched_configs(Path(tmp) / "configs", args.frame_gain, args.frame_norm)
         return demo_main(["--out", str(args.out)])
 
 

@@ -66,6 +66,11 @@ class ModelConfig:
             estimators that need a covariance with every pose.  The variance head reads a
             detached copy of the LSTM output, so the pose path trains exactly as without it.
             Off by default and in ``paper()`` (the paper's network), on in ``small()``.
+        rgb_frame_norm: the RGB encoder standardises each frame of its pair (zero mean, a fixed
+            spread, over the frame's pixels and channels) before its first convolution, inside the
+            graph: an exposure change between the two frames -- an affine change of the input --
+            cannot read as motion.  dbvio's addition, off by default and in ``paper()``; the
+            runtime is unchanged (the exported graph carries it).
     """
 
     height: int = 64
@@ -90,6 +95,7 @@ class ModelConfig:
     fusion: str = "cmf"
     visual_head: str = "fused"
     age_frame: str = "carried"
+    rgb_frame_norm: bool = False
 
     def __post_init__(self) -> None:
         for name in ("height", "width", "imu_samples", "visual_dim", "imu_dim", "cmf_dim", "cmf_heads",
@@ -98,7 +104,7 @@ class ModelConfig:
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise InputError(f"ModelConfig.{name} must be a positive int, got {v!r}")
         for name in ("use_db", "use_dgf", "use_age", "age_rotation_prior", "predict_uncertainty",
-                     "rotation_prior_without_age"):
+                     "rotation_prior_without_age", "rgb_frame_norm"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"ModelConfig.{name} must be a bool, got {getattr(self, name)!r}")
         if self.fusion not in FUSIONS:

@@ -45,15 +45,38 @@ def _conv_bn(in_ch: int, out_ch: int, kernel: int, stride: int) -> nn.Sequential
     )
 
 
-class FlowNetEncoder(nn.Module):
-    """FlowNetS contracting encoder on a channel-stacked frame pair; returns the stride-64 map."""
+#: the spread each frame is standardised to (``frame_norm``): about a natural image's in ``x / 255 - 0.5``
+FRAME_NORM_STD = 0.25
+FRAME_NORM_EPS = 1e-6
 
-    def __init__(self, in_ch: int, width_mult: float = 1.0):
+
+def standardise_frames(x: Tensor, frames: int) -> Tensor:
+    """``(B, frames * c, H, W)``: each frame's ``c`` channels to zero mean and :data:`FRAME_NORM_STD` spread.
+
+    Why: a frame-to-frame exposure change (auto-exposure, flicker) is an affine change of a frame's
+    values; standardised, the pair the convolutions see no longer differs by it.  A constant frame
+    (zero spread) stays at zero (``FRAME_NORM_EPS``)."""
+    y = x.unflatten(1, (frames, x.shape[1] // frames))
+    mean = y.mean(dim=(2, 3, 4), keepdim=True)
+    centred = y - mean
+    var = (centred * centred).mean(dim=(2, 3, 4), keepdim=True)
+    return (centred * torch.rsqrt(var + FRAME_NORM_EPS) * FRAME_NORM_STD).flatten(1, 2)
+
+
+class FlowNetEncoder(nn.Module):
+    """FlowNetS contracting encoder on a channel-stacked frame pair; returns the stride-64 map.
+
+    ``frame_norm``: standardise each of the pair's two frames first (:func:`standardise_frames`)."""
+
+    def __init__(self, in_ch: int, width_mult: float = 1.0, frame_norm: bool = False):
         super().__init__()
         if in_ch < 1:
             raise InputError(f"FlowNetEncoder: in_ch must be >= 1, got {in_ch}")
+        if frame_norm and in_ch % 2:
+            raise InputError(f"FlowNetEncoder: frame_norm needs a pair (an even in_ch), got {in_ch}")
         self.in_ch = int(in_ch)
         self.width_mult = float(width_mult)
+        self.frame_norm = bool(frame_norm)
         prev = self.in_ch
         for name, ch, k, s in FLOWNET_LAYERS:
             out = scaled_channels(ch, width_mult)
@@ -73,6 +96,8 @@ class FlowNetEncoder(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         """``(B, in_ch, H, W) -> (B, C6, H/64, W/64)`` (rounded up)."""
+        if self.frame_norm:
+            x = standardise_frames(x, 2)
         for name, _, _, _ in FLOWNET_LAYERS:
             x = getattr(self, name)(x)
         return x
