@@ -75,7 +75,7 @@ def variants(recorded, virtual, only: tuple[str, ...] | None = None) -> dict[str
 
 
 def main(argv: list[str] | None = None) -> int:
-    from benchmarks.partial_view import recorded_imaging
+    from benchmarks.partial_view import recorded_imaging, recorded_plan
     from dbvio_runtime import cpu
     from dbvio_runtime.trajectory_io import read_kitti, read_tum
     from dbvio_train import demo
@@ -94,10 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     ood = res.get("ood")
     if not ood:
         raise SystemExit(f"{args.demo}: results.json has no OOD set")
-    plan = demo.plan_for_depth(demo.PLANS[(res["preset"], False)], res.get("depth_source", "rendered"))
-    world = res["world"]["name"]
-    specs = {f"{split}_{kw['preset']}_s{kw['seed']}": kw
-             for split, kw in demo.dataset_specs(plan, 0, world, tuple(res["world"].get("without", ())))}
+    plan, specs = recorded_plan(res)
     model = args.demo / "model"
     traj = args.demo / "trajectories"
     t0 = time.perf_counter()

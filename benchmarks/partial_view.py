@@ -39,6 +39,18 @@ def recorded_imaging(d: dict[str, Any]):
     return ImagingParams(**{**d, "sensor": sensor})
 
 
+def recorded_plan(res: dict[str, Any]):
+    """``(plan, specs)`` of a demo's ``results.json``: its full plan with the rig its depth source needs (the
+    right camera of a stereo demo), and each sequence's ``make_sequence`` kwargs by name."""
+    from dbvio_train import demo
+
+    plan = demo.plan_for_depth(demo.PLANS[(res["preset"], False)], res.get("depth_source", "rendered"))
+    world = res["world"]
+    specs = {f"{split}_{kw['preset']}_s{kw['seed']}": kw
+             for split, kw in demo.dataset_specs(plan, 0, world["name"], tuple(world.get("without", ())))}
+    return plan, specs
+
+
 def main(argv: list[str] | None = None) -> int:
     from dbvio_runtime import cpu
     from dbvio_runtime.camera import MIN_VIEW_COVERAGE, CameraRemap
@@ -56,9 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     models = dict(m.split("=", 1) for m in args.model)
     res = json.loads((args.demo / "results.json").read_text())
-    plan = demo.PLANS[(res["preset"], False)]
-    specs = {f"{split}_{kw['preset']}_s{kw['seed']}": kw
-             for split, kw in demo.dataset_specs(plan, 0, res["world"]["name"], tuple(res["world"].get("without", ())))}
+    plan, specs = recorded_plan(res)
     out: dict[str, Any] = {"demo": str(args.demo), "demo_commit": res["commit"], "commit": git_commit(),
                            "models": models, "environment": {"cpu_flags": cpu.reported_flags()}, "sequences": {}}
     with tempfile.TemporaryDirectory() as tmp:

@@ -43,3 +43,13 @@ def test_a_subset_of_rows_and_an_unknown_row():
     assert list(variants(drawn, virtual, ("gamma", "all"))) == ["gamma", "all"]
     with pytest.raises(ValueError, match="unknown rows"):
         variants(drawn, virtual, ("sharpness",))
+
+
+def test_a_recorded_demo_plan_carries_its_depth_sources_rig_and_its_sequences():
+    """``benchmarks.partial_view.recorded_plan``: what both re-render scripts rebuild a demo's sequences from."""
+    from benchmarks.partial_view import recorded_plan
+
+    stereo, specs = recorded_plan({"preset": "car", "depth_source": "stereo", "world": {"name": "default"}})
+    assert stereo.stereo_baseline_m == 0.54 and {"test_car_s1001", "test_kitti_replay_s2002"} <= set(specs)
+    mono, _ = recorded_plan({"preset": "car", "depth_source": "mono", "world": {"name": "wide", "without": []}})
+    assert mono.stereo_baseline_m is None  # the wide world's mono-like depth renders no right camera
