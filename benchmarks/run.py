@@ -107,6 +107,7 @@ def bench_config(name: str, args: argparse.Namespace, peak_gflops: float, peak_i
     from benchmarks.pipeline import TimedOdometer, time_preprocessing
     from benchmarks.timing import interleaved
     from benchmarks.torch_step import step_fn
+    from dbvio_runtime.options import OdometerOptions
     from dbvio_train.model.profile import profile_step
 
     model, model_dir, export_s = export_cached(name, args.cache, args.quick)
@@ -136,8 +137,10 @@ def bench_config(name: str, args: argparse.Namespace, peak_gflops: float, peak_i
                 "ort_fp32_sequential": (model_dir, False), "ort_int8_sequential": (model_dir / "int8", False)}
     odos = {k: TimedOdometer.load(d, threads=args.threads, parallel=par, graph_cache=graph_cache)
             for k, (d, par) in variants.items()}
-    odos["int8_low_memory"] = TimedOdometer.load(model_dir / "int8", threads=args.threads, parallel=False,
-                                                 graph_cache=graph_cache, int8_conv="qlinearconv")
+    # timed as it is soaked: the profile's own settings, not a copy of them
+    low = OdometerOptions.low_memory()
+    odos["int8_low_memory"] = TimedOdometer.load(model_dir / "int8", threads=args.threads, parallel=low.parallel,
+                                                 graph_cache=graph_cache, backend=low.backend, int8_conv=low.int8_conv)
     # the same graphs on OpenVINO (fp32; int8 QDQ; the lowered int8 where OpenVINO reads it; QDQ with
     # OpenVINO encoders): see benchmarks/openvino_bench.py
     ov_odos, ov_skipped = openvino_bench.load_variants(openvino_bench.variant_folders(model_dir, QLINEARCONV),

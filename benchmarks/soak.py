@@ -130,7 +130,6 @@ def soak(model_dir: str | Path, steps: int, threads: int | None = 2, sample_ever
     cache = None if graph_cache == "none" else graph_cache
     if low_memory:
         opts = OdometerOptions.low_memory(threads=threads, keep_trajectory=False, graph_cache=cache)
-        backend, int8_conv = opts.backend, opts.int8_conv
     else:
         opts = OdometerOptions(threads=threads, keep_trajectory=False, graph_cache=cache, backend=backend,
                                int8_conv=int8_conv)
@@ -175,7 +174,7 @@ def soak(model_dir: str | Path, steps: int, threads: int | None = 2, sample_ever
     q = max(len(step_s) // 4, 1)
     return {
         "model": str(model_dir), "steps": steps, "threads": threads, "stream": stream, "graph_cache": graph_cache,
-        "backend": backend, "int8_conv": int8_conv, "parallel": opts.parallel,
+        "backend": opts.backend, "int8_conv": opts.int8_conv, "parallel": opts.parallel,
         "graph_choices": {g: f"{c.get('backend')}/{c.get('variant')}" for g, c in odo.graph_choices.items()},
         "rss_start_mb": round(rss_start, 2), "rss_after_load_mb": round(rss_loaded, 2),
         "peak_rss_mb": round(peak_rss_mb(), 2), "steady_rss_mb": round(float(np.median(half)), 2),

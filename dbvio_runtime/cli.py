@@ -140,7 +140,8 @@ def run_sequence(model_dir: str | Path, seq_dir: str | Path, threads: int | None
     from .sequence_rig import SequenceRig
 
     # one session policy for the model's graphs and a depth network
-    common = {"threads": threads, "zero_velocity": zero_velocity, **({} if match_rate else {"min_interval_fraction": None})}
+    common = {"threads": threads, "zero_velocity": zero_velocity,
+              **({} if match_rate else {"min_interval_fraction": None})}
     if low_memory:
         if (backend, int8_conv) != ("auto", "auto"):
             raise InputError(f"low_memory sets backend and int8_conv itself; got backend={backend!r}, "

@@ -41,7 +41,8 @@ def test_a_real_difference_is_found_and_the_point_estimate_is_the_pooled_mean():
     assert gap.gap == pytest.approx(float(np.mean(np.concatenate(b) - np.concatenate(a))))
     assert gap.mean_b - gap.mean_a == pytest.approx(gap.gap)
     assert gap.excludes_zero and gap.ci95[0] < gap.gap < gap.ci95[1] and 0.6 < gap.gap < 1.0
-    assert (gap.num_sequences, gap.num_steps) == (2, 500) and all(1 <= b <= n // 3 for b, n in zip(gap.block_steps, (300, 200)))
+    assert (gap.num_sequences, gap.num_steps) == (2, 500)
+    assert all(1 <= b <= n // 3 for b, n in zip(gap.block_steps, (300, 200)))
     d = gap.to_dict()
     assert d["ci95"] == list(gap.ci95) and d["excludes_zero"] is True
     same = paired_step_gap([(a[0], a[0])])
