@@ -1,7 +1,7 @@
 """Experiment (issue 17, transfer): the car demo with a wider per-frame exposure augmentation, or with the RGB
-encoder standardising each frame.
+encoder standardising each frame, or matching the two frames' exposure.
 
-    python benchmarks/flicker_aug_demo.py OUT [--frame-gain G] [--frame-norm]
+    python benchmarks/flicker_aug_demo.py OUT [--frame-gain G] [--frame-norm | --gain-match]
 
 Why: one factor at a time (``benchmarks/ood_factors.py``), the OOD imaging's frame-to-frame exposure
 flicker -- 10-14 % per frame and an auto-exposure step in 5 % of the frames -- is what costs the car
@@ -12,7 +12,9 @@ no imaging chain at all, and training augments each frame's gain by at most 3 %
 (``configs/demo.toml`` copied with ``augment_frame_gain`` set), under the demo's own budget; score the
 result with ``benchmarks/ood_factors.py --demo OUT``. ``--frame-norm`` instead sets ``[model]
 rgb_frame_norm = true`` (:func:`dbvio_train.model.encoders.standardise_frames`): the encoder cannot see an
-exposure change between the frames of a pair at all, instead of learning to ignore one.
+exposure change between the frames of a pair at all, instead of learning to ignore one.  ``--gain-match`` sets
+``[model] rgb_gain_match = true`` (:func:`dbvio_train.model.encoders.match_pair_gain`): the pair's two frames are
+scaled to their geometric-mean intensity, which removes a gain between them without dividing by a frame's contrast.
 """
 
 from __future__ import annotations
@@ -28,9 +30,10 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def patched_configs(dest: Path, frame_gain: float | None = None, frame_norm: bool = False) -> Path:
+def patched_configs(dest: Path, frame_gain: float | None = None, frame_norm: bool = False,
+                    gain_match: bool = False) -> Path:
     """A copy of ``configs/`` whose car demo config (``demo.toml``) sets ``[data] augment_frame_gain`` and / or
-    ``[model] rgb_frame_norm``."""
+    ``[model] rgb_frame_norm`` or ``rgb_gain_match``."""
     from dbvio_train import demo
 
     shutil.copytree(demo.REPO_CONFIGS, dest)
@@ -41,6 +44,8 @@ def patched_configs(dest: Path, frame_gain: float | None = None, frame_norm: boo
         edits.append((r"(?m)^augment = true$", f"augment = true\naugment_frame_gain = {frame_gain!r}"))
     if frame_norm:
         edits.append((r"(?m)^\[model\]$", "[model]\nrgb_frame_norm = true"))
+    if gain_match:
+        edits.append((r"(?m)^\[model\]$", "[model]\nrgb_gain_match = true"))
     for pattern, repl in edits:
         text, n = re.subn(pattern, repl, text)
         if n != 1:
@@ -53,13 +58,16 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("out", type=Path)
     ap.add_argument("--frame-gain", type=float, default=None, help="[data] augment_frame_gain (default: the config's)")
-    ap.add_argument("--frame-norm", action="store_true", help="[model] rgb_frame_norm = true")
+    how = ap.add_mutually_exclusive_group()
+    how.add_argument("--frame-norm", action="store_true", help="[model] rgb_frame_norm = true")
+    how.add_argument("--gain-match", action="store_true", help="[model] rgb_gain_match = true")
     args = ap.parse_args(argv)
     from dbvio_train import demo
     from dbvio_train.demo_cli import main as demo_main
 
     with tempfile.TemporaryDirectory() as tmp:
-        demo.REPO_CONFIGS = patched_configs(Path(tmp) / "configs", args.frame_gain, args.frame_norm)
+        demo.REPO_CONFIGS = patched_configs(Path(tmp) / "configs", args.frame_gain, args.frame_norm,
+                                            args.gain_match)
         return demo_main(["--out", str(args.out)])
 
 

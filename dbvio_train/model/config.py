@@ -71,6 +71,12 @@ class ModelConfig:
             graph: an exposure change between the two frames -- an affine change of the input --
             cannot read as motion.  dbvio's addition, off by default and in ``paper()``; the
             runtime is unchanged (the exported graph carries it).
+        rgb_gain_match: the RGB encoder scales the two frames of its pair to the pair's
+            geometric-mean intensity before its first convolution, inside the graph
+            (:func:`~dbvio_train.model.encoders.match_pair_gain`): an exposure change between
+            the frames -- a common factor on a frame's display values -- cannot read as motion,
+            and unlike ``rgb_frame_norm`` nothing is divided by a frame's contrast.  dbvio's
+            addition, off by default and in ``paper()``; exclusive with ``rgb_frame_norm``.
     """
 
     height: int = 64
@@ -96,6 +102,7 @@ class ModelConfig:
     visual_head: str = "fused"
     age_frame: str = "carried"
     rgb_frame_norm: bool = False
+    rgb_gain_match: bool = False
 
     def __post_init__(self) -> None:
         for name in ("height", "width", "imu_samples", "visual_dim", "imu_dim", "cmf_dim", "cmf_heads",
@@ -104,9 +111,11 @@ class ModelConfig:
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise InputError(f"ModelConfig.{name} must be a positive int, got {v!r}")
         for name in ("use_db", "use_dgf", "use_age", "age_rotation_prior", "predict_uncertainty",
-                     "rotation_prior_without_age", "rgb_frame_norm"):
+                     "rotation_prior_without_age", "rgb_frame_norm", "rgb_gain_match"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"ModelConfig.{name} must be a bool, got {getattr(self, name)!r}")
+        if self.rgb_frame_norm and self.rgb_gain_match:
+            raise InputError("ModelConfig: rgb_frame_norm and rgb_gain_match are alternatives; set at most one")
         if self.fusion not in FUSIONS:
             raise InputError(f"ModelConfig.fusion must be one of {FUSIONS}, got {self.fusion!r}")
         if self.age_frame not in AGE_FRAMES:

@@ -59,7 +59,7 @@ class DBVIO(nn.Module):
             raise InputError(f"DBVIO expects a ModelConfig, got {type(cfg).__name__}")
         self.cfg = cfg
         wm = cfg.width_mult
-        self.rgb_encoder = FlowNetEncoder(6, wm, frame_norm=cfg.rgb_frame_norm)
+        self.rgb_encoder = FlowNetEncoder(6, wm, frame_norm=cfg.rgb_frame_norm, gain_match=cfg.rgb_gain_match)
         self.depth_encoder = FlowNetEncoder(2, wm) if cfg.use_dgf else None
         map_hw = FlowNetEncoder.output_hw(cfg.height, cfg.width)
         self.visual_fusion = VisualFusion(self.rgb_encoder.out_channels, map_hw, cfg.visual_dim, cfg.use_dgf, cfg.dropout,

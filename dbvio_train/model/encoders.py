@@ -17,6 +17,7 @@ import torch
 from torch import Tensor, nn
 
 from dbvio_runtime.errors import InputError
+from dbvio_runtime.preprocess import RGB_OFFSET
 
 #: (name, out channels at width_mult 1, kernel, stride)
 FLOWNET_LAYERS: tuple[tuple[str, int, int, int], ...] = (
@@ -63,20 +64,49 @@ def standardise_frames(x: Tensor, frames: int) -> Tensor:
     return (centred * torch.rsqrt(var + FRAME_NORM_EPS) * FRAME_NORM_STD).flatten(1, 2)
 
 
+#: the darkest frame mean (on the ``[0, 1]`` intensity scale) :func:`match_pair_gain` divides by
+GAIN_MATCH_EPS = 1e-3
+
+
+def match_pair_gain(x: Tensor, frames: int = 2) -> Tensor:
+    """``(B, frames * c, H, W)`` in the encoder's ``x / 255 - 0.5`` scale: each frame's intensities
+    scaled so that every frame of the pair has the pair's geometric-mean intensity.
+
+    Why: an exposure or gain change between two frames (auto-exposure, mains flicker) multiplies a
+    frame's display values by one factor -- exactly so for a gain ``b`` on linear light under the
+    sensor's power-law transfer curve, ``(b L) ** (1 / gamma) = b ** (1 / gamma) L ** (1 / gamma)``,
+    up to clipping.  The pair the convolutions see then no longer differs by it; the same gain on
+    both frames (the scene's light level) is left as it was.  Unlike :func:`standardise_frames`
+    (zero mean, a fixed spread), nothing is divided by a frame's contrast: the factors are about 1,
+    so a low-contrast frame's sensor noise is not amplified.  This is the gain half of the affine
+    brightness compensation direct odometry estimates per frame pair (Engel et al., DSO), here in
+    closed form from the frames' means."""
+    y = x.unflatten(1, (frames, x.shape[1] // frames)) - RGB_OFFSET  # [0, 1] intensities
+    mean = y.mean(dim=(2, 3, 4), keepdim=True).clamp_min(GAIN_MATCH_EPS)
+    log_mean = torch.log(mean)
+    scale = torch.exp(log_mean.mean(dim=1, keepdim=True) - log_mean)
+    return (y * scale + RGB_OFFSET).flatten(1, 2)
+
+
 class FlowNetEncoder(nn.Module):
     """FlowNetS contracting encoder on a channel-stacked frame pair; returns the stride-64 map.
 
-    ``frame_norm``: standardise each of the pair's two frames first (:func:`standardise_frames`)."""
+    ``frame_norm``: standardise each of the pair's two frames first (:func:`standardise_frames`);
+    ``gain_match``: equalise the two frames' exposure first (:func:`match_pair_gain`).  At most one."""
 
-    def __init__(self, in_ch: int, width_mult: float = 1.0, frame_norm: bool = False):
+    def __init__(self, in_ch: int, width_mult: float = 1.0, frame_norm: bool = False, gain_match: bool = False):
         super().__init__()
         if in_ch < 1:
             raise InputError(f"FlowNetEncoder: in_ch must be >= 1, got {in_ch}")
-        if frame_norm and in_ch % 2:
-            raise InputError(f"FlowNetEncoder: frame_norm needs a pair (an even in_ch), got {in_ch}")
+        for name, on in (("frame_norm", frame_norm), ("gain_match", gain_match)):
+            if on and in_ch % 2:
+                raise InputError(f"FlowNetEncoder: {name} needs a pair (an even in_ch), got {in_ch}")
+        if frame_norm and gain_match:
+            raise InputError("FlowNetEncoder: frame_norm and gain_match are alternatives; choose one")
         self.in_ch = int(in_ch)
         self.width_mult = float(width_mult)
         self.frame_norm = bool(frame_norm)
+        self.gain_match = bool(gain_match)
         prev = self.in_ch
         for name, ch, k, s in FLOWNET_LAYERS:
             out = scaled_channels(ch, width_mult)
@@ -98,6 +128,8 @@ class FlowNetEncoder(nn.Module):
         """``(B, in_ch, H, W) -> (B, C6, H/64, W/64)`` (rounded up)."""
         if self.frame_norm:
             x = standardise_frames(x, 2)
+        elif self.gain_match:
+            x = match_pair_gain(x, 2)
         for name, _, _, _ in FLOWNET_LAYERS:
             x = getattr(self, name)(x)
         return x
