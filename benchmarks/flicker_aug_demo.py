@@ -1,7 +1,7 @@
 """Experiment (issue 17, transfer): the car demo with a wider per-frame exposure augmentation, or with the RGB
 encoder standardising each frame, or matching the two frames' exposure.
 
-    python benchmarks/flicker_aug_demo.py OUT [--frame-gain G] [--frame-norm | --gain-match]
+    python benchmarks/flicker_aug_demo.py OUT [--frame-gain G] [--frame-norm | --gain-match] [--sensor-noise F]
 
 Why: one factor at a time (``benchmarks/ood_factors.py``), the OOD imaging's frame-to-frame exposure
 flicker -- 10-14 % per frame and an auto-exposure step in 5 % of the frames -- is what costs the car
@@ -15,6 +15,8 @@ rgb_frame_norm = true`` (:func:`dbvio_train.model.encoders.standardise_frames`):
 exposure change between the frames of a pair at all, instead of learning to ignore one.  ``--gain-match`` sets
 ``[model] rgb_gain_match = true`` (:func:`dbvio_train.model.encoders.match_pair_gain`): the pair's two frames are
 scaled to their geometric-mean intensity, which removes a gain between them without dividing by a frame's contrast.
+``--sensor-noise F`` sets ``[data] augment_sensor_noise = F``: that fraction of the training windows gets the shot and
+read noise of a sensor drawn from the training imaging family (:func:`dbvio_train.data.windows.apply_photometric`).
 """
 
 from __future__ import annotations
@@ -31,9 +33,9 @@ if __package__ in (None, ""):
 
 
 def patched_configs(dest: Path, frame_gain: float | None = None, frame_norm: bool = False,
-                    gain_match: bool = False) -> Path:
+                    gain_match: bool = False, sensor_noise: float | None = None) -> Path:
     """A copy of ``configs/`` whose car demo config (``demo.toml``) sets ``[data] augment_frame_gain`` and / or
-    ``[model] rgb_frame_norm`` or ``rgb_gain_match``."""
+    ``augment_sensor_noise``, and / or ``[model] rgb_frame_norm`` or ``rgb_gain_match``."""
     from dbvio_train import demo
 
     shutil.copytree(demo.REPO_CONFIGS, dest)
@@ -42,6 +44,8 @@ def patched_configs(dest: Path, frame_gain: float | None = None, frame_norm: boo
     edits = []
     if frame_gain is not None:
         edits.append((r"(?m)^augment = true$", f"augment = true\naugment_frame_gain = {frame_gain!r}"))
+    if sensor_noise is not None:
+        edits.append((r"(?m)^augment = true$", f"augment = true\naugment_sensor_noise = {sensor_noise!r}"))
     if frame_norm:
         edits.append((r"(?m)^\[model\]$", "[model]\nrgb_frame_norm = true"))
     if gain_match:
@@ -61,13 +65,14 @@ def main(argv: list[str] | None = None) -> int:
     how = ap.add_mutually_exclusive_group()
     how.add_argument("--frame-norm", action="store_true", help="[model] rgb_frame_norm = true")
     how.add_argument("--gain-match", action="store_true", help="[model] rgb_gain_match = true")
+    ap.add_argument("--sensor-noise", type=float, default=None, help="[data] augment_sensor_noise (a fraction)")
     args = ap.parse_args(argv)
     from dbvio_train import demo
     from dbvio_train.demo_cli import main as demo_main
 
     with tempfile.TemporaryDirectory() as tmp:
         demo.REPO_CONFIGS = patched_configs(Path(tmp) / "configs", args.frame_gain, args.frame_norm,
-                                            args.gain_match)
+                                            args.gain_match, args.sensor_noise)
         return demo_main(["--out", str(args.out)])
 
 

@@ -66,6 +66,7 @@ BASE = '[data]\nkind = "synthetic"\n[model]\npreset = "small"\n[[stages]]\nname 
         ('[data]\nkind = "synthetic"\n', ["stages"]),
         ("batch_size = [", ["invalid TOML"]),
         (BASE.replace('kind = "synthetic"', 'kind = "synthetic"\naugment_frame_gain = 1.5'), ["augment_frame_gain"]),
+        (BASE.replace('kind = "synthetic"', 'kind = "synthetic"\naugment_sensor_noise = 1.5'), ["augment_sensor_noise"]),
     ],
 )
 def test_bad_configs_name_the_file_and_the_key(tmp_path, text, words):
@@ -180,5 +181,9 @@ def test_the_per_frame_exposure_augmentation_reaches_the_training_windows(tmp_pa
         cfg = load_config(_write(tmp_path, text))
         ds = _build_dataset(cfg, cfg.model_config(), [seq])
         assert ds.augmentation.per_frame_gain == want
+        assert ds.augmentation.sensor_noise == 0.0  # clean frames unless asked
+    noisy = load_config(_write(tmp_path, BASE.replace('kind = "synthetic"',
+                                                      'kind = "synthetic"\naugment = true\naugment_sensor_noise = 0.5\n')))
+    assert _build_dataset(noisy, noisy.model_config(), [seq]).augmentation.sensor_noise == 0.5
     off = load_config(_write(tmp_path, BASE))
     assert _build_dataset(off, off.model_config(), [seq]).augmentation is None

@@ -49,11 +49,55 @@ from .sequence import Sequence
 
 @dataclass(frozen=True)
 class Augmentation:
-    """Photometric jitter applied per window: gain and bias on the [0, 1] intensity scale."""
+    """Photometric jitter applied per window: gain and bias on the [0, 1] intensity scale, and optionally
+    sensor noise (``sensor_noise``: the fraction of windows that get it)."""
 
     brightness_gain: float = 0.2  # window gain in [1 - g, 1 + g]
     brightness_bias: float = 0.05  # window bias in [-b, b]
     per_frame_gain: float = 0.03  # extra per-frame exposure flicker
+    #: fraction of windows whose frames get shot and read noise of a sensor drawn from the training
+    #: imaging family (:meth:`~dbvio_train.data.synthetic.image_formation.ImagingConfig.train`: its gain,
+    #: full well and read noise ranges), one sensor per window (:func:`apply_photometric`)
+    sensor_noise: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= float(self.sensor_noise) <= 1.0:
+            raise InputError(f"Augmentation.sensor_noise must be a fraction in [0, 1], got {self.sensor_noise!r}")
+
+
+#: the aug vector's fields after the L per-frame gains (``raw_frames`` items): bias, output units per
+#: electron (0: no noise), read noise in output units, the window's noise seed (< 2**24: exact in float32)
+AUG_TAIL = 4
+NOISE_SEED_LIMIT = 2**24
+
+
+def apply_photometric(rgb: torch.Tensor, gain: torch.Tensor, bias: torch.Tensor, per_e: torch.Tensor,
+                      read_out: torch.Tensor, seeds: torch.Tensor) -> torch.Tensor:
+    """The training augmentation of a batch of windows, one definition for both item paths.
+
+    ``rgb`` ``(B, L, 3, H, W)`` in ``x / 255 - 0.5``; per window ``gain`` ``(B, L)`` (per frame),
+    ``bias``, ``per_e``, ``read_out``, ``seeds`` ``(B,)``.  A window with ``per_e > 0`` first gets
+    sensor noise in linear light (display gamma 2.2): the variance of a linear value ``x`` is
+    ``x * per_e + read_out**2`` -- :func:`~dbvio_train.data.synthetic.image_formation.sensor_noise`'s
+    model, with its Poisson shot noise as a Gaussian of the same variance -- drawn from a generator
+    seeded by the window's seed, so an item is augmented alike on every device and on resume.  Then
+    ``clip((x + 0.5) * gain + bias, 0, 1) - 0.5``."""
+    from dbvio_train.data.synthetic.image_formation import DISPLAY_GAMMA
+
+    off = torch.tensor(RGB_OFFSET, dtype=torch.float32, device=rgb.device)
+    x = rgb - off
+    noisy = torch.nonzero(per_e > 0).flatten().tolist()
+    if noisy:
+        x = x.clone()
+        for b in noisy:
+            g = torch.Generator(device=rgb.device)
+            g.manual_seed(int(seeds[b].item()))
+            lin = torch.clamp(x[b], 0.0, 1.0) ** DISPLAY_GAMMA
+            std = torch.sqrt(lin * per_e[b] + read_out[b] * read_out[b])
+            lin = torch.clamp(lin + std * torch.randn(lin.shape, generator=g, device=rgb.device), 0.0, 1.0)
+            x[b] = lin ** (1.0 / DISPLAY_GAMMA)
+    b_ = bias.reshape(-1, 1, 1, 1, 1)
+    return torch.clamp(x * gain.reshape(gain.shape[0], -1, 1, 1, 1) + b_, 0.0, 1.0) + off
 
 
 @dataclass
@@ -294,8 +338,7 @@ class VioWindowDataset(Dataset):
         if self.raw_frames:
             out["rgb_u8"] = torch.from_numpy(np.array(a.rgb_u8[s : s + L]))  # a private copy of the window
             if self.augmentation is not None:
-                gain, bias = self._augment_params(L)
-                out["aug"] = torch.from_numpy(np.r_[gain.reshape(-1), np.float32(bias)].astype(np.float32))
+                out["aug"] = torch.from_numpy(self._augment_params(L))
         else:
             # same float32 arithmetic as preprocess_rgb, so un-augmented items equal it bit for bit
             rgb = a.rgb_u8[s : s + L].astype(np.float32) * np.float32(RGB_SCALE) + np.float32(RGB_OFFSET)
@@ -318,27 +361,45 @@ class VioWindowDataset(Dataset):
             "T_start_cam": torch.from_numpy(T_start_cam.astype(np.float32)),
         }
 
-    def _augment_params(self, n: int) -> tuple[NDArray[np.float32], float]:
-        """Per-frame gains ``(n, 1, 1, 1)`` float32 and one bias, from the item's (seeded) torch RNG."""
+    def _augment_params(self, n: int) -> NDArray[np.float32]:
+        """The window's aug vector, from the item's (seeded) torch RNG: ``n`` per-frame gains, then
+        :data:`AUG_TAIL` fields (bias, per_e, read_out, noise seed; :func:`apply_photometric`)."""
         aug = self.augmentation
         rng = np.random.default_rng(int(torch.randint(0, 2**31 - 1, ()).item()))  # per-worker torch seed
         gain = 1.0 + rng.uniform(-aug.brightness_gain, aug.brightness_gain)
-        gain = gain * (1.0 + rng.uniform(-aug.per_frame_gain, aug.per_frame_gain, size=(n, 1, 1, 1)))
+        gain = gain * (1.0 + rng.uniform(-aug.per_frame_gain, aug.per_frame_gain, size=n))
         bias = rng.uniform(-aug.brightness_bias, aug.brightness_bias)
-        return gain.astype(np.float32), bias
+        per_e = read_out = 0.0
+        seed = 0
+        if aug.sensor_noise > 0 and rng.uniform() < aug.sensor_noise:
+            from dbvio_train.data.synthetic.image_formation import ImagingConfig
+
+            c = ImagingConfig.train()
+            per_e = rng.uniform(*c.gain) / rng.uniform(*c.full_well_e)  # output units per electron
+            read_out = rng.uniform(*c.read_noise_e) * per_e
+            seed = int(rng.integers(0, NOISE_SEED_LIMIT))
+        return np.r_[gain, bias, per_e, read_out, seed].astype(np.float32)
 
     def _augment(self, rgb: NDArray[np.float32]) -> NDArray[np.float32]:
-        gain, bias = self._augment_params(rgb.shape[0])
-        x = (rgb - np.float32(RGB_OFFSET)) * gain + np.float32(bias)
-        return (np.clip(x, 0.0, 1.0) + np.float32(RGB_OFFSET)).astype(np.float32)
+        v = torch.from_numpy(self._augment_params(rgb.shape[0]))[None]
+        out = apply_photometric(torch.from_numpy(rgb)[None], *unpack_aug(v, rgb.shape[0]))
+        return out[0].numpy()
+
+
+def unpack_aug(aug: torch.Tensor, L: int) -> tuple[torch.Tensor, ...]:
+    """A batch of aug vectors ``(B, L + AUG_TAIL)`` -> :func:`apply_photometric`'s gain, bias, per_e,
+    read_out, seeds."""
+    if aug.shape[-1] != L + AUG_TAIL:
+        raise InputError(f"aug vectors of {L} frames must have {L + AUG_TAIL} values, got {aug.shape[-1]}")
+    return aug[:, :L], aug[:, L], aug[:, L + 1], aug[:, L + 2], aug[:, L + 3]
 
 
 def finish_on_device(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """A batch of ``raw_frames`` items, already on the training device -> the float items of the default mode.
 
     The same float32 arithmetic as ``preprocess_rgb`` and ``VioWindowDataset._augment`` (uint8 x 1/255 - 0.5,
-    then ``clip((x + 0.5) * gain + bias, 0, 1) - 0.5``), so a CPU run gives the default mode's batch bit for
-    bit; on a GPU the normalisation and augmentation run there.  Depth (float16 from the cache) -> float32.
+    then :func:`apply_photometric`), so a CPU run gives the default mode's batch bit for bit; on a GPU the
+    normalisation and augmentation run there.  Depth (float16 from the cache) -> float32.
     """
     if "rgb_u8" not in batch:
         return batch
@@ -348,11 +409,7 @@ def finish_on_device(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         + torch.tensor(RGB_OFFSET, dtype=torch.float32, device=u8.device)
     aug = out.pop("aug", None)
     if aug is not None:
-        L = rgb.shape[1]
-        gain = aug[:, :L].reshape(-1, L, 1, 1, 1)
-        bias = aug[:, L].reshape(-1, 1, 1, 1, 1)
-        off = torch.tensor(RGB_OFFSET, dtype=torch.float32, device=u8.device)
-        rgb = torch.clamp((rgb - off) * gain + bias, 0.0, 1.0) + off
+        rgb = apply_photometric(rgb, *unpack_aug(aug, rgb.shape[1]))
     out["rgb"] = rgb
     out["depth"] = out["depth"].to(torch.float32)
     return out

@@ -49,6 +49,9 @@ class DataConfig:
     #: of the window's gain), the frame-to-frame auto-exposure change a pair can show
     #: (``data.windows.Augmentation.per_frame_gain``)
     augment_frame_gain: float = 0.03
+    #: with ``augment``: the fraction of windows that get shot and read noise of a sensor drawn from the
+    #: training imaging family (``data.windows.Augmentation.sensor_noise``); 0 = clean frames, as rendered
+    augment_sensor_noise: float = 0.0
     #: KITTI camera-IMU tie when <drive>_sync/image_02/timestamps.txt is absent: raw time of the first
     #: odometry frame minus the drive's first OXTS stamp (s).  Never guessed (dbvio_runtime.kitti_reader)
     kitti_clock_offset_s: float | None = None
@@ -75,6 +78,9 @@ class DataConfig:
         _positive(self.stride, f"{where}.stride")
         if not (0.0 <= float(self.augment_frame_gain) < 1.0):
             raise ConfigError(f"{where}.augment_frame_gain must be in [0, 1), got {self.augment_frame_gain!r}")
+        if not (0.0 <= float(self.augment_sensor_noise) <= 1.0):
+            raise ConfigError(f"{where}.augment_sensor_noise must be a fraction in [0, 1], "
+                              f"got {self.augment_sensor_noise!r}")
         _positive(self.synthetic_seconds, f"{where}.synthetic_seconds")
         _positive(self.synthetic_height, f"{where}.synthetic_height")
         _positive(self.synthetic_width, f"{where}.synthetic_width")
