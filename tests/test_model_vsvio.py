@@ -37,6 +37,9 @@ def test_vsvio_config_is_ours_with_the_additions_off():
                paper.lstm_layers, fusion=paper.fusion)
     assert isinstance(b.cmf, ConcatFusion) and b.cell.input_size == 512 + 256  # VS-VIO's LSTM input
     assert ModelConfig.from_dict(cfg.to_dict()) == cfg
+    # from a config with dbvio's photometric normalisation on (the car demo's), the peer stays as published
+    ours = ModelConfig.vsvio(ModelConfig.small().replace(rgb_gain_match=True))
+    assert (ours.rgb_gain_match, ours.rgb_frame_norm) == (False, False)
     with pytest.raises(Exception, match="fusion"):
         ModelConfig(fusion="gated")
     with pytest.raises(Exception, match="use_dgf=False"):

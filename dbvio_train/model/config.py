@@ -167,12 +167,13 @@ class ModelConfig:
     def vsvio(cls, base: "ModelConfig | None" = None) -> "ModelConfig":
         """The VS-VIO peer (Yang et al., ECCV 2022, ``fuse_method='cat'``) at ``base``'s sizes (default
         :meth:`small`): FlowNetS encoder + linear visual head, 1-D conv IMU encoder, concatenation, one
-        LSTM and its pose head -- this network with DB, DGF, AGE, CMF and the VFM convolutions off.
-        ``paper()`` sizes give VS-VIO's published ones (visual 512, IMU 256, LSTM 2 x 1024)."""
+        LSTM and its pose head -- this network with DB, DGF, AGE, CMF and the VFM convolutions off, and
+        without dbvio's in-graph photometric normalisation (``rgb_frame_norm``, ``rgb_gain_match``): the
+        peer as published.  ``paper()`` sizes give VS-VIO's published ones (visual 512, IMU 256, LSTM 2 x 1024)."""
         base = cls.small() if base is None else base
         return base.replace(use_db=False, use_dgf=False, use_age=False, age_rotation_prior=False,
                             rotation_prior_without_age=False, fusion="concat", visual_head="linear",
-                            predict_uncertainty=False)
+                            predict_uncertainty=False, rgb_frame_norm=False, rgb_gain_match=False)
 
     @classmethod
     def small(cls) -> "ModelConfig":
