@@ -41,13 +41,15 @@ def recorded_imaging(d: dict[str, Any]):
 
 def recorded_plan(res: dict[str, Any]):
     """``(plan, specs)`` of a demo's ``results.json``: its full plan with the rig its depth source needs (the
-    right camera of a stereo demo), and each sequence's ``make_sequence`` kwargs by name."""
+    right camera of a stereo demo), and each sequence's ``make_sequence`` kwargs by name, drawn with the
+    demo's ``--seed`` (``results.json`` ``seed``; runs before it was recorded used 0)."""
     from dbvio_train import demo
 
     plan = demo.plan_for_depth(demo.PLANS[(res["preset"], False)], res.get("depth_source", "rendered"))
     world = res["world"]
     specs = {f"{split}_{kw['preset']}_s{kw['seed']}": kw
-             for split, kw in demo.dataset_specs(plan, 0, world["name"], tuple(world.get("without", ())))}
+             for split, kw in demo.dataset_specs(plan, int(res.get("seed", 0)), world["name"],
+                                                 tuple(world.get("without", ())))}
     return plan, specs
 
 

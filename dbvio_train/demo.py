@@ -890,7 +890,7 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, progress: bool
         METHOD_LABELS[m]: {s: SequenceScores(v["t_rel_pct"], v["r_rel_deg_per_km"], v["ate_rmse_m"],
                                               v["ate_se3_rmse_m"])
                            for s, v in per.items()} for m, per in scores.items()})
-    results: dict[str, Any] = {"plan": asdict(plan), "commit": commit, "timings_s": timings,
+    results: dict[str, Any] = {"plan": asdict(plan), "commit": commit, "seed": int(seed), "timings_s": timings,
                                "depth_source": depth_source,
                                "held_out_sequences": [s.name for s in test_seqs],
                                "training_budget": {**budget.to_dict(), "refits": guard.to_dict(),

@@ -30,6 +30,7 @@ def test_quick_demo_end_to_end(tmp_path):
     assert all(r["step_scale"] == 1.0 and r["left_s"] > 3000 and r["speed"] > 0 for r in budget["refits"])
     assert "Before stage `dual_age`" in (out / "report.md").read_text()
     assert results["environment"]["physical_cores"] >= 1
+    assert results["seed"] == 0  # what benchmarks.partial_view.recorded_plan redraws the sequences with
     for method in METHODS:
         for key in ("t_rel_pct", "r_rel_deg_per_km", "ate_rmse_m"):
             assert math.isfinite(results[method][key]), (method, key)

@@ -53,3 +53,7 @@ def test_a_recorded_demo_plan_carries_its_depth_sources_rig_and_its_sequences():
     assert stereo.stereo_baseline_m == 0.54 and {"test_car_s1001", "test_kitti_replay_s2002"} <= set(specs)
     mono, _ = recorded_plan({"preset": "car", "depth_source": "mono", "world": {"name": "wide", "without": []}})
     assert mono.stereo_baseline_m is None  # the wide world's mono-like depth renders no right camera
+    # a demo run with --seed 1 records it; its held-out sequences are another draw, and are found
+    _, seeded = recorded_plan({"preset": "car", "depth_source": "stereo", "world": {"name": "default"}, "seed": 1})
+    assert {"test_car_s1002", "test_kitti_replay_s2003"} <= set(seeded) and "test_car_s1001" not in seeded
+    assert seeded["test_car_s1002"]["seed"] == 1002
