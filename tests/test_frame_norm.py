@@ -36,10 +36,11 @@ def test_each_frame_is_standardised_and_an_exposure_change_between_frames_is_gon
         FlowNetEncoder(3, 0.125, frame_norm=True)
 
 
-def test_a_model_with_frame_norm_exports_and_the_runtime_matches_torch(tmp_path_factory):
-    model, root = exported_tiny(tmp_path_factory.mktemp("fnorm"), name="frame_norm", rgb_frame_norm=True)
-    assert model.rgb_encoder.frame_norm
-    stream = make_stream(21, seed=6)
+@pytest.mark.parametrize("switch, attr, seed", [("rgb_frame_norm", "frame_norm", 6), ("rgb_gain_match", "gain_match", 7)])
+def test_a_model_with_the_photometric_step_exports_and_the_runtime_matches_torch(tmp_path_factory, switch, attr, seed):
+    model, root = exported_tiny(tmp_path_factory.mktemp(attr), name=attr, **{switch: True})
+    assert getattr(model.rgb_encoder, attr)
+    stream = make_stream(21, seed=seed)
     odo = Odometer.from_dir(root, options=OdometerOptions(threads=1))
     res = run_odometer(odo, stream, np.eye(3))
     ref = torch_reference_poses(model, stream, np.eye(3), R_BC)
@@ -89,13 +90,3 @@ def test_gain_match_equalises_the_frames_and_a_gain_between_them_becomes_a_commo
     with pytest.raises(InputError, match="alternatives"):
         ModelConfig(rgb_frame_norm=True, rgb_gain_match=True)
 
-
-def test_a_model_with_gain_match_exports_and_the_runtime_matches_torch(tmp_path_factory):
-    model, root = exported_tiny(tmp_path_factory.mktemp("gmatch"), name="gain_match", rgb_gain_match=True)
-    assert model.rgb_encoder.gain_match
-    stream = make_stream(21, seed=7)
-    odo = Odometer.from_dir(root, options=OdometerOptions(threads=1))
-    res = run_odometer(odo, stream, np.eye(3))
-    ref = torch_reference_poses(model, stream, np.eye(3), R_BC)
-    got = np.array([np.concatenate([r.rotvec, r.trans]) for r in res[1:]])
-    assert np.abs(got - ref).max() <= 1e-4
