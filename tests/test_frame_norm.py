@@ -89,4 +89,3 @@ def test_gain_match_equalises_the_frames_and_a_gain_between_them_becomes_a_commo
         FlowNetEncoder(6, 0.125, frame_norm=True, gain_match=True)
     with pytest.raises(InputError, match="alternatives"):
         ModelConfig(rgb_frame_norm=True, rgb_gain_match=True)
-
