@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     from dbvio_train import demo
     from dbvio_train.data.synthetic.writer import write_euroc
     from dbvio_train.eval.ate_rpe import relative_pose_error
-    from dbvio_train.eval.paired import paired_step_gap
+    from dbvio_train.eval.paired import gap_text, paired_step_gap
     from dbvio_train.train.checkpoint import git_commit
     from dbvio_train.train.evaluate import evaluate_sequence
 
@@ -139,8 +139,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{first['mean_a']:.2f} cm | |")
     for name, r in rows.items():
         g = r["per_step_gap"]
-        print(f"| {name} | {r['t_rel_pct']:.2f} % | {g['mean_b']:.2f} cm | {g['gap']:+.2f} cm "
-              f"({g['ci95'][0]:+.2f} to {g['ci95'][1]:+.2f}) |")
+        print(f"| {name} | {r['t_rel_pct']:.2f} % | {g['mean_b']:.2f} cm | {gap_text(g, unit='cm')} |")
     if args.json:
         args.json.write_text(json.dumps(out, indent=1) + "\n", encoding="utf-8")
     return 0

@@ -41,6 +41,8 @@ def demo_gap(demo: Path) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from dbvio_train.eval.paired import gap_text
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("demos", nargs="+", type=Path)
     ap.add_argument("--json", type=Path)
@@ -50,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
         t = r["per_step_gap"]["trans_cm"]
         print(f"{r['demo']} ({r['preset']}, {r['commit'][:7] if r['commit'] else '?'}): t_rel gap "
               f"{r['t_rel_gap_pct']:+.2f} points; per-step translation {t['mean_a']:.2f} -> {t['mean_b']:.2f} cm, "
-              f"gap {t['gap']:+.2f} cm [{t['ci95'][0]:+.2f}, {t['ci95'][1]:+.2f}] blocks {t['block_steps']}")
+              f"gap {gap_text(t, unit='cm')}, blocks {t['block_steps']}")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1) + "\n", encoding="utf-8")
     return 0

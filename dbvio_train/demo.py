@@ -1057,11 +1057,13 @@ def _per_step_gap_lines(step: dict | None) -> list[str]:
     """The report's per-step transfer gap (absent in results written before it existed)."""
     if not step:
         return []
+    from dbvio_train.eval.paired import interval_text
+
     t, r = step["trans_cm"], step["rot_deg"]
     verdict = lambda x: "excludes 0" if x["excludes_zero"] else "includes 0"  # noqa: E731
     return [f"Per step (1-frame RPE, the same {t['num_steps']} frames, paired): translation "
             f"{t['mean_a']:.2f} -> {t['mean_b']:.2f} cm, gap **{t['gap']:+.2f} cm** (95 % block-bootstrap interval "
-            f"{t['ci95'][0]:+.2f} to {t['ci95'][1]:+.2f}, {verdict(t)}); "
+            f"{interval_text(t, '+.2f')}, {verdict(t)}); "
             f"rotation {r['mean_a']:.3g} -> {r['mean_b']:.3g} deg, "
-            f"gap {r['gap']:+.3g} deg ({r['ci95'][0]:+.3g} to {r['ci95'][1]:+.3g}, {verdict(r)}). "
+            f"gap {r['gap']:+.3g} deg ({interval_text(r, '+.3g')}, {verdict(r)}). "
             "The interval covers this model on these frames, not another training run.", ""]

@@ -8,7 +8,7 @@ import pytest
 from dbvio_runtime.errors import InputError
 from dbvio_runtime.geometry import accumulate_poses, se3_from_rt, so3_exp
 from dbvio_train.eval.ate_rpe import relative_pose_error
-from dbvio_train.eval.paired import paired_step_gap, per_step_transfer_gap
+from dbvio_train.eval.paired import gap_text, interval_text, paired_step_gap, per_step_transfer_gap
 
 
 def _ar1(n: int, phi: float, rng: np.random.Generator) -> np.ndarray:
@@ -45,6 +45,10 @@ def test_a_real_difference_is_found_and_the_point_estimate_is_the_pooled_mean():
     assert all(1 <= b <= n // 3 for b, n in zip(gap.block_steps, (300, 200)))
     d = gap.to_dict()
     assert d["ci95"] == list(gap.ci95) and d["excludes_zero"] is True
+    lo, hi = gap.ci95
+    assert interval_text(d) == f"{lo:+.2f} to {hi:+.2f}"
+    assert gap_text(d, unit="cm") == f"{gap.gap:+.2f} cm ({lo:+.2f} to {hi:+.2f})"
+    assert gap_text(d, "+.3g") == f"{gap.gap:+.3g} ({lo:+.3g} to {hi:+.3g})"
     same = paired_step_gap([(a[0], a[0])])
     assert same.gap == 0.0 and same.ci95 == (0.0, 0.0) and not same.excludes_zero
 

@@ -101,6 +101,18 @@ class PairedGap:
                 "resampling": "circular moving blocks of steps, within each sequence"}
 
 
+def interval_text(gap: Mapping[str, Any], fmt: str = "+.2f") -> str:
+    """A recorded gap's (:meth:`StepGap.to_dict`) 95 % interval as ``+2.33 to +6.37``."""
+    lo, hi = gap["ci95"]
+    return f"{lo:{fmt}} to {hi:{fmt}}"
+
+
+def gap_text(gap: Mapping[str, Any], fmt: str = "+.2f", unit: str = "") -> str:
+    """A recorded gap with its interval, ``+4.46 cm (+2.33 to +6.37)``: how the benchmarks print one."""
+    u = f" {unit}" if unit else ""
+    return f"{gap['gap']:{fmt}}{u} ({interval_text(gap, fmt)})"
+
+
 def paired_step_gap(pairs: Sequence[tuple[NDArray[np.floating], NDArray[np.floating]]], metric: str = "",
                     block_steps: int | str = AUTO, n_boot: int = 2000, seed: int = 0) -> PairedGap:
     """The mean of ``b - a`` over the steps of all sequences (``pairs``: one ``(a, b)`` per sequence, per-step
